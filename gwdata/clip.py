@@ -1,0 +1,288 @@
+"""Clip format v1: what one webdataset sample holds, how it is stored and how it decodes.
+
+A clip is one camera over F = n_obs + n_fut frames at a fixed step; frame c = n_obs - 1 is the current frame.
+Decoded, it is a dict with exactly the keys of :data:`CLIP_KEYS` (shapes in docs/clip-format.md).
+
+Storage (members of one sample, all under the sample key):
+
+- ``meta.json``          the ``meta`` dict (canonical JSON).
+- ``geom.npz``           small arrays (intrinsics, poses, encodings, trajectory, ego status, agents); a
+                         deterministic zip of ``.npy`` members, readable with ``np.load(allow_pickle=False)``.
+- ``f<i>.jpg``           frame i's RGB image, JPEG quality 95; absent when the image is unavailable.
+- ``f<i>.depth.png``     frame i's depth as 16-bit PNG in 1/256 m (0 = unknown, at most 255.996 m); absent
+                         when depth is unavailable.
+
+Point maps are not stored: they are the stored depth unprojected with the stored intrinsics.
+No member is a pickle.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import cv2
+import numpy as np
+
+from . import geometry
+
+SCHEMA_VERSION = "gwdata.clip/1"
+CLIP_KEYS = ("meta", "images", "depth", "points", "intrinsics", "T_ego_cam", "rel_pose", "pose_enc",
+             "T_cur_ego", "trajectory", "ego_status", "ego_status_valid", "agents")
+PER_FRAME_FIELDS = ("images", "depth", "points")
+GEOM_ARRAYS = ("intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory", "ego_status",
+               "ego_status_valid", "agents_boxes", "agents_valid", "agents_track_ids")
+EGO_STATUS_NAMES = ("vx", "vy", "ax", "ay", "steering", "yaw_rate", "cmd_left", "cmd_straight", "cmd_right",
+                    "cmd_unknown")
+TRAJECTORY_POSES = 8
+DEPTH_SCALE = 256.0
+MAX_STORED_DEPTH = 65535 / DEPTH_SCALE
+JPEG_QUALITY = 95
+
+# Round-trip tolerances of the stored representation, tested in tests/test_clip_format.py.
+DEPTH_TOLERANCE_M = 0.5 / DEPTH_SCALE
+IMAGE_MEAN_ABS_TOLERANCE = 3.0
+
+
+def sanitize_key(key: str) -> str:
+    """A webdataset-safe key: webdataset splits a member name at its first dot, so only [A-Za-z0-9_-] remain."""
+    out = "".join(c if (c.isascii() and (c.isalnum() or c in "-_")) else "_" for c in str(key))
+    if not out:
+        raise ValueError("empty clip key")
+    return out
+
+
+def image_member(i: int) -> str:
+    return f"f{i}.jpg"
+
+
+def depth_member(i: int) -> str:
+    return f"f{i}.depth.png"
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Encoding
+
+
+def encode_depth_png(depth) -> bytes:
+    """(H, W) metres -> 16-bit PNG at 1/256 m; non-finite and non-positive values are stored as 0 (unknown)."""
+    d = np.asarray(depth, dtype=np.float64)
+    if np.any(np.isfinite(d) & (d > MAX_STORED_DEPTH + 1e-9)):
+        raise ValueError(f"depth above {MAX_STORED_DEPTH:.3f} m cannot be stored; cap it first")
+    q = np.rint(np.where(np.isfinite(d) & (d > 0), d, 0) * DEPTH_SCALE).astype(np.uint16)
+    ok, buf = cv2.imencode(".png", q, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_depth_png(data: bytes) -> np.ndarray:
+    q = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if q is None or q.dtype != np.uint16 or q.ndim != 2:
+        raise ValueError("depth member is not a 16-bit single-channel PNG")
+    return q.astype(np.float32) / np.float32(DEPTH_SCALE)
+
+
+def encode_jpeg(rgb) -> bytes:
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(np.asarray(rgb, np.uint8)[..., ::-1]),
+                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError("image member is not a decodable JPEG")
+    return bgr[..., ::-1].copy()
+
+
+def encode_npz(arrays: dict) -> bytes:
+    """Deterministic .npz: members in the given order, fixed timestamps, no compression, no pickles."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, arr in arrays.items():
+            arr = np.ascontiguousarray(arr)
+            if arr.dtype.hasobject:
+                raise TypeError(f"{name}: object arrays would need pickles")
+            member = io.BytesIO()
+            np.lib.format.write_array(member, arr, allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, member.getvalue())
+    return buf.getvalue()
+
+
+def decode_npz(data: bytes) -> dict:
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _check(name, arr, shape, dtype):
+    arr = np.asarray(arr)
+    if arr.shape != tuple(shape):
+        raise ValueError(f"clip field {name}: shape {arr.shape}, expected {tuple(shape)}")
+    return arr.astype(dtype, copy=False)
+
+
+def encode_clip(clip: dict) -> dict:
+    """Clip dict (the decoded layout, ``points`` not required) -> ordered {member name: bytes}.
+
+    ``images``/``depth`` rows of frames whose meta availability flag is False are not stored.
+    """
+    meta = clip["meta"]
+    F = meta["n_obs"] + meta["n_fut"]
+    H, W = meta["image_hw"]
+    avail = meta["available"]
+    images = [encode_jpeg(_check("images", clip["images"][i], (H, W, 3), np.uint8)) if avail["image"][i]
+              else None for i in range(F)]
+    depths = [encode_depth_png(_check("depth", clip["depth"][i], (H, W), np.float32)) if avail["depth"][i]
+              else None for i in range(F)]
+    return assemble_members(meta, clip, images, depths)
+
+
+def assemble_members(meta: dict, arrays: dict, jpegs: list, depth_pngs: list) -> dict:
+    """Members of one clip from its meta, its small arrays and already-encoded frame bytes (None = absent).
+
+    The clip assembly calls this directly so each source frame is encoded once however many clips hold it.
+    """
+    F = meta["n_obs"] + meta["n_fut"]
+    if len(jpegs) != F or len(depth_pngs) != F:
+        raise ValueError(f"expected {F} frames of image and depth bytes")
+    for i in range(F):
+        if (jpegs[i] is not None) != bool(meta["available"]["image"][i]) or \
+                (depth_pngs[i] is not None) != bool(meta["available"]["depth"][i]):
+            raise ValueError(f"frame {i}: stored members disagree with the availability flags")
+    geom = {
+        "intrinsics": _check("intrinsics", arrays["intrinsics"], (F, 3, 3), np.float32),
+        "T_ego_cam": _check("T_ego_cam", arrays["T_ego_cam"], (F, 4, 4), np.float64),
+        "rel_pose": _check("rel_pose", arrays["rel_pose"], (F, 4, 4), np.float64),
+        "pose_enc": _check("pose_enc", arrays["pose_enc"], (F, 9), np.float32),
+        "T_cur_ego": _check("T_cur_ego", arrays["T_cur_ego"], (F, 4, 4), np.float64),
+        "trajectory": _check("trajectory", arrays["trajectory"], (TRAJECTORY_POSES, 3), np.float32),
+        "ego_status": _check("ego_status", arrays["ego_status"], (10,), np.float32),
+        "ego_status_valid": _check("ego_status_valid", arrays["ego_status_valid"], (10,), bool),
+    }
+    agents = arrays.get("agents") or empty_agents()
+    n = np.asarray(agents["track_ids"]).shape[0]
+    geom["agents_boxes"] = _check("agents.boxes", agents["boxes"], (TRAJECTORY_POSES + 1, n, 7), np.float32)
+    geom["agents_valid"] = _check("agents.valid", agents["valid"], (TRAJECTORY_POSES + 1, n), bool)
+    geom["agents_track_ids"] = np.asarray(agents["track_ids"], dtype=str).reshape(n)
+    members = {"meta.json": json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False).encode(),
+               "geom.npz": encode_npz(geom)}
+    for i in range(F):
+        if jpegs[i] is not None:
+            members[image_member(i)] = jpegs[i]
+    for i in range(F):
+        if depth_pngs[i] is not None:
+            members[depth_member(i)] = depth_pngs[i]
+    return members
+
+
+def empty_agents() -> dict:
+    return {"boxes": np.zeros((TRAJECTORY_POSES + 1, 0, 7), np.float32),
+            "valid": np.zeros((TRAJECTORY_POSES + 1, 0), bool),
+            "track_ids": np.zeros((0,), dtype="<U1")}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Decoding
+
+
+def frame_selection(spec, meta) -> list:
+    """Frame indices for a per-frame field: 'all', 'obs', 'fut', or an explicit list of indices."""
+    n_obs, F = meta["n_obs"], meta["n_obs"] + meta["n_fut"]
+    if spec is None or spec == "all":
+        return list(range(F))
+    if spec == "obs":
+        return list(range(n_obs))
+    if spec == "fut":
+        return list(range(n_obs, F))
+    idx = [int(i) for i in spec]
+    if any(i < 0 or i >= F for i in idx):
+        raise ValueError(f"frame selection {spec!r} outside 0..{F - 1}")
+    return idx
+
+
+def normalize_fields(fields) -> tuple:
+    if fields is None:
+        return CLIP_KEYS
+    fields = tuple(fields)
+    unknown = [f for f in fields if f not in CLIP_KEYS]
+    if unknown:
+        raise ValueError(f"unknown clip fields {unknown}; known: {', '.join(CLIP_KEYS)}")
+    return tuple(k for k in CLIP_KEYS if k in fields or k == "meta")
+
+
+def members_needed(fields) -> set:
+    """Member-name patterns a decode of ``fields`` touches ('meta.json', 'geom.npz', 'img', 'depth')."""
+    need = {"meta.json"}
+    for f in fields:
+        if f == "images":
+            need.add("img")
+        elif f in ("depth", "points"):
+            need.add("depth")
+            if f == "points":
+                need.add("geom.npz")
+        elif f != "meta":
+            need.add("geom.npz")
+    return need
+
+
+def decode_clip(members: dict, fields=None, frames=None) -> dict:
+    """{member name: bytes} -> clip dict holding ``fields`` (all by default; ``meta`` always).
+
+    Args:
+        members: raw member bytes keyed by member name without the sample key (``meta.json``, ``f0.jpg``...).
+        fields: clip keys to decode; others are left out of the result.
+        frames: optional {field: 'all'|'obs'|'fut'|[indices]} for the per-frame fields images/depth/points;
+            the returned array then holds only those frames, in that order.
+    """
+    fields = normalize_fields(fields)
+    frames = frames or {}
+    meta = json.loads(members["meta.json"])
+    out = {"meta": meta}
+    H, W = meta["image_hw"]
+    geom = decode_npz(members["geom.npz"]) if any(f not in ("meta", "images", "depth") for f in fields) else None
+    for name in ("intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory", "ego_status",
+                 "ego_status_valid"):
+        if name in fields:
+            out[name] = geom[name]
+    if "agents" in fields:
+        out["agents"] = {"boxes": geom["agents_boxes"], "valid": geom["agents_valid"],
+                         "track_ids": geom["agents_track_ids"]}
+    if "images" in fields:
+        sel = frame_selection(frames.get("images"), meta)
+        imgs = np.zeros((len(sel), H, W, 3), np.uint8)
+        for j, i in enumerate(sel):
+            data = members.get(image_member(i))
+            if data is not None:
+                imgs[j] = decode_jpeg(data)
+        out["images"] = imgs
+    if "depth" in fields or "points" in fields:
+        depth_cache = {}
+
+        def depth_of(i):
+            if i not in depth_cache:
+                data = members.get(depth_member(i))
+                depth_cache[i] = decode_depth_png(data) if data is not None else np.zeros((H, W), np.float32)
+            return depth_cache[i]
+
+        if "depth" in fields:
+            sel = frame_selection(frames.get("depth"), meta)
+            out["depth"] = np.stack([depth_of(i) for i in sel]) if sel else np.zeros((0, H, W), np.float32)
+        if "points" in fields:
+            sel = frame_selection(frames.get("points"), meta)
+            pts = np.zeros((len(sel), H, W, 3), np.float32)
+            for j, i in enumerate(sel):
+                pts[j] = geometry.unproject_depth(depth_of(i), geom["intrinsics"][i])
+            out["points"] = pts
+    return {k: out[k] for k in CLIP_KEYS if k in out}
+
+
+def decode_webdataset_sample(sample: dict, fields=None, frames=None) -> dict:
+    """Decode a raw sample from plain ``webdataset.WebDataset`` (keys '__key__', 'meta.json', 'f0.jpg', ...)."""
+    members = {k: v for k, v in sample.items() if not k.startswith("__")}
+    return decode_clip(members, fields=fields, frames=frames)

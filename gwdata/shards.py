@@ -1,0 +1,204 @@
+"""Webdataset tar shards: deterministic, atomic writing and random-access reading.
+
+Every member gets mtime 0, mode 0644, uid/gid 0 and empty owner names, so identical clips give identical bytes.
+A shard is written under a temporary name and renamed only when complete; an empty shard is never written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tarfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .atomic import atomic_open
+from .errors import GwdataError
+
+BLOCK = 512
+DEFAULT_MAX_CLIPS = 1000
+DEFAULT_MAX_BYTES = 1 << 30
+
+
+def tar_header(name: str, size: int) -> bytes:
+    info = tarfile.TarInfo(name)
+    info.size = size
+    info.mtime = 0
+    info.mode = 0o644
+    info.uid = info.gid = 0
+    info.uname = info.gname = ""
+    info.type = tarfile.REGTYPE
+    return info.tobuf(format=tarfile.GNU_FORMAT, encoding="utf-8", errors="strict")
+
+
+def _pad(n: int) -> bytes:
+    return b"\0" * ((-n) % BLOCK)
+
+
+@dataclass
+class ClipEntry:
+    """Where one clip's members sit inside a tar: data offsets and sizes, and the clip's byte span."""
+    key: str
+    names: list = field(default_factory=list)
+    offsets: list = field(default_factory=list)
+    sizes: list = field(default_factory=list)
+    start: int = 0
+    end: int = 0
+
+
+class TarClipWriter:
+    """Append clips (groups of members sharing a key) to one tar file, atomically published on close."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._ctx = atomic_open(self.path, "wb")
+        self._f = self._ctx.__enter__()
+        self._hash = hashlib.sha256()
+        self.pos = 0
+        self.clips = 0
+
+    def _write(self, data: bytes):
+        self._f.write(data)
+        self._hash.update(data)
+        self.pos += len(data)
+
+    def add_clip(self, key: str, members: dict) -> ClipEntry:
+        entry = ClipEntry(key=key, start=self.pos)
+        for name, data in members.items():
+            hdr = tar_header(f"{key}.{name}", len(data))
+            self._write(hdr)
+            entry.names.append(name)
+            entry.offsets.append(self.pos)
+            entry.sizes.append(len(data))
+            self._write(data)
+            self._write(_pad(len(data)))
+        entry.end = self.pos
+        self.clips += 1
+        return entry
+
+    def close(self) -> str:
+        """Write the end-of-archive blocks, publish the file, return its sha256."""
+        self._write(b"\0" * (2 * BLOCK))
+        self._ctx.__exit__(None, None, None)
+        return self._hash.hexdigest()
+
+    def abort(self):
+        try:
+            raise RuntimeError("aborted")
+        except RuntimeError as e:
+            self._ctx.__exit__(type(e), e, e.__traceback__)
+
+
+@dataclass
+class ShardInfo:
+    path: str  # relative to the dataset folder
+    clips: int
+    bytes: int
+    sha256: str
+
+
+class ShardSetWriter:
+    """Write clips into numbered shards ``<prefix>-000000.tar`` of at most ``max_clips`` / about ``max_bytes``.
+
+    ``add_clip`` returns (shard index, ClipEntry); ``close`` returns the list of ShardInfo.
+    """
+
+    def __init__(self, folder, prefix: str, max_clips: int = DEFAULT_MAX_CLIPS, max_bytes: int = DEFAULT_MAX_BYTES,
+                 subdir: str = "shards"):
+        if max_clips < 1 or max_bytes < 1:
+            raise ValueError("shard limits must be positive")
+        self.folder = Path(folder)
+        self.prefix = prefix
+        self.subdir = subdir
+        self.max_clips = max_clips
+        self.max_bytes = max_bytes
+        self.shards: list = []
+        self._writer = None
+
+    def _rel(self, k: int) -> str:
+        return f"{self.subdir}/{self.prefix}-{k:06d}.tar"
+
+    def add_clip(self, key: str, members: dict):
+        size = sum(len(tar_header(f"{key}.{n}", len(d))) + len(d) + len(_pad(len(d))) for n, d in members.items())
+        w = self._writer
+        if w is not None and w.clips > 0 and (w.clips >= self.max_clips or w.pos + size > self.max_bytes):
+            self._finish()
+            w = None
+        if w is None:
+            self._writer = TarClipWriter(self.folder / self._rel(len(self.shards)))
+        entry = self._writer.add_clip(key, members)
+        return self._rel(len(self.shards)), entry
+
+    def _finish(self):
+        w = self._writer
+        digest = w.close()
+        self.shards.append(ShardInfo(self._rel(len(self.shards)), w.clips, w.pos, digest))
+        self._writer = None
+
+    def close(self) -> list:
+        if self._writer is not None:
+            self._finish()
+        return list(self.shards)
+
+    def abort(self):
+        if self._writer is not None:
+            self._writer.abort()
+            self._writer = None
+
+
+def read_tar_members(path) -> list:
+    """Sequentially list (member name, data offset, size) of a tar, for checking and index rebuilding."""
+    out = []
+    with tarfile.open(path, "r:") as tf:
+        for m in tf:
+            if m.isfile():
+                out.append((m.name, m.offset_data, m.size))
+    return out
+
+
+def file_sha256(path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(chunk), b""):
+                h.update(block)
+    except FileNotFoundError:
+        raise GwdataError("file is missing", path) from None
+    return h.hexdigest()
+
+
+class RangeReader:
+    """Random-access reads of byte ranges from shard files, one open handle per file and process.
+
+    Handles are reopened after a fork so DataLoader workers never share a file offset.
+    """
+
+    def __init__(self):
+        self._pid = os.getpid()
+        self._files = {}
+
+    def read(self, path, offset: int, size: int) -> bytes:
+        if os.getpid() != self._pid:
+            self._files = {}
+            self._pid = os.getpid()
+        f = self._files.get(path)
+        if f is None:
+            try:
+                f = self._files[path] = open(path, "rb")
+            except FileNotFoundError:
+                raise GwdataError("shard is missing", path) from None
+        data = os.pread(f.fileno(), size, offset)
+        if len(data) != size:
+            raise GwdataError(f"shard is truncated (wanted {size} bytes at {offset})", path)
+        return data
+
+    def close(self):
+        for f in self._files.values():
+            f.close()
+        self._files = {}
+
+    def __getstate__(self):
+        return {}
+
+    def __setstate__(self, state):
+        self.__init__()
