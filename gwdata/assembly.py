@@ -1,0 +1,356 @@
+"""Clip assembly: per-camera frame streams -> encoded clips, shared by every source.
+
+Frames are chosen at the clip step from timestamps (never by assuming a rate) and clips never span a gap
+larger than 1.5 x step. Each source frame is decoded, undistorted, resized, projected and encoded once per
+stream however many overlapping clips hold it. Geometry (relative poses, pose encoding, trajectory, ego status,
+agents) is computed here from the poses the source provides.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections import Counter
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import numpy as np
+
+from . import clip as clipfmt
+from . import geometry, imaging
+from .errors import BadInput
+
+TRAJ_STEP_S = 0.5      # NAVSIM: 8 poses at 0.5 s
+TRAJ_TOLERANCE_S = 0.1  # a future pose may be this far off its 0.5 s slot (format sheet's gap rule)
+STEP_TOLERANCE = 0.2    # consecutive clip frames are less than 20 % off the step apart
+
+
+@dataclass(frozen=True)
+class ClipOptions:
+    """Conversion options shared by every source (the `gwdata convert` common options)."""
+    n_obs: int = 4
+    n_fut: int = 4
+    step_s: float = 0.5
+    stride: int = 1
+    width: int = imaging.DEFAULT_WIDTH
+    size: Optional[tuple] = None      # (W, H)
+    native_res: bool = False
+    min_depth: float = 1.0
+    max_depth: float = 150.0
+    require_trajectory: bool = False
+
+    def __post_init__(self):
+        if self.n_obs < 1 or self.n_fut < 0 or self.stride < 1 or self.step_s <= 0:
+            raise ValueError("n_obs >= 1, n_fut >= 0, stride >= 1 and step > 0 are required")
+        if not 0 < self.max_depth <= clipfmt.MAX_STORED_DEPTH:
+            raise ValueError(f"--max-depth must be in (0, {clipfmt.MAX_STORED_DEPTH:.2f}] m (16-bit depth storage)")
+        if self.size is not None and (self.size[0] < 1 or self.size[1] < 1):
+            raise ValueError("--size must be positive")
+
+    @property
+    def n_frames(self) -> int:
+        return self.n_obs + self.n_fut
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["size"] = list(self.size) if self.size is not None else None
+        return d
+
+
+def options_hash(clip_options: ClipOptions, source_options: dict, source_name: str, version: str) -> str:
+    blob = json.dumps({"clip": clip_options.as_dict(), "source": source_options, "name": source_name,
+                       "version": version}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def select_frames(timestamps_us, step_s: float) -> list:
+    """Split a stream into segments of frames spaced ``step_s`` apart, chosen from the timestamps.
+
+    From each chosen frame the next is the one whose spacing is nearest to the step among those spaced less than
+    ``STEP_TOLERANCE`` x step off it (0.1 s at 0.5 s, the format sheets' gap rule); none there ends the segment, so
+    clips never span a gap (in particular none larger than 1.5 x step). Returns lists of stream indices.
+    """
+    t = np.asarray(timestamps_us, dtype=np.int64)
+    if t.size and np.any(np.diff(t) <= 0):
+        raise BadInput("frame timestamps are not strictly increasing")
+    step = int(round(step_s * 1e6))
+    segments, i = [], 0
+    while i < len(t):
+        seg = [i]
+        while True:
+            last = seg[-1]
+            tol = int(round(STEP_TOLERANCE * step))
+            lo = np.searchsorted(t, t[last] + step - tol, side="right")  # strictly within the tolerance
+            hi = np.searchsorted(t, t[last] + step + tol, side="left")
+            if lo >= hi:
+                break
+            cand = np.arange(lo, hi)
+            seg.append(int(cand[np.argmin(np.abs(t[cand] - t[last] - step))]))
+        segments.append(seg)
+        i = seg[-1] + 1
+    return segments
+
+
+@dataclass
+class FrameProduct:
+    jpeg: Optional[bytes]
+    depth_png: Optional[bytes]
+    K_out: np.ndarray
+    missing: list  # human-readable reasons for unavailable items
+
+
+class StreamAssembler:
+    """Turns one camera stream of FrameRecords into encoded clips (member dicts).
+
+    After iterating :meth:`clips`, ``skipped`` counts clip-level skip reasons and ``examples`` holds one example
+    message per reason; ``future_unavailable`` counts clips written with some future frame unavailable.
+    """
+
+    def __init__(self, source_cls, scene, camera: str, frames: list, opts: ClipOptions, header: dict):
+        self.src = source_cls
+        self.scene = scene
+        self.camera = camera
+        self.frames = frames
+        self.opts = opts
+        self.header = header  # source, split, converter, options_hash, ego_origin, depth_kind, time_source, heading
+        self.skipped = Counter()
+        self.examples = {}
+        self.future_unavailable = 0
+        self.frames_processed = 0
+        self._cache = {}
+        self._undistort = imaging.Undistorter()
+        self._plan = None
+        self._times = np.array([f.timestamp_us for f in frames], dtype=np.int64)
+
+    # ---------------------------------------------------------------- per-frame work (once per frame)
+
+    def _native_hw(self, frame, image=None):
+        if frame.image_hw is not None:
+            hw = tuple(int(x) for x in frame.image_hw)
+            if image is not None and image.shape[:2] != hw:
+                raise BadInput(f"image is {image.shape[1]}x{image.shape[0]}, the records say {hw[1]}x{hw[0]}",
+                               frame.image_path)
+            return hw
+        return None if image is None else image.shape[:2]
+
+    def _plan_for(self, frame, hw):
+        key = (np.asarray(frame.K, np.float64).tobytes(), tuple(hw))
+        if self._plan is None or self._plan[0] != key:
+            o = self.opts
+            try:
+                plan = imaging.plan_output(frame.K, hw, width=o.width, size=o.size, native=o.native_res)
+            except ValueError as e:
+                raise BadInput(str(e), frame.image_path) from None
+            self._plan = (key, plan)
+        return self._plan[1]
+
+    def _product(self, j: int) -> FrameProduct:
+        if j in self._cache:
+            return self._cache[j]
+        f = self.frames[j]
+        missing = []
+        image = None
+        if f.image_path is None or not os.path.exists(f.image_path):
+            missing.append(f"image {f.image_path or '(none)'} missing")
+        else:
+            image = self.src.read_image(f.image_path)
+            if imaging.has_distortion(f.distortion):
+                image = self._undistort(image, f.K, f.distortion)
+        hw = self._native_hw(f, image) or self._stream_hw()
+        if hw is None:
+            raise BadInput(f"no image of camera {self.camera} exists to take the native size from")
+        plan = self._plan_for(f, hw)
+        jpeg = clipfmt.encode_jpeg(imaging.resample_image(image, plan)) if image is not None else None
+        depth = self._depth(f, plan, hw, missing)
+        prod = FrameProduct(jpeg, clipfmt.encode_depth_png(depth) if depth is not None else None, plan.K_out,
+                            missing)
+        self._cache[j] = prod
+        self.frames_processed += 1
+        return prod
+
+    def _stream_hw(self):
+        for f in self.frames:
+            if f.image_hw is not None:
+                return tuple(f.image_hw)
+        for f in self.frames:
+            if f.image_path and os.path.exists(f.image_path):
+                return self.src.read_image(f.image_path).shape[:2]
+        return None
+
+    def _depth(self, f, plan, native_hw, missing):
+        o = self.opts
+        if f.depth_path is not None:
+            if not os.path.exists(f.depth_path):
+                missing.append(f"depth {f.depth_path} missing")
+                return None
+            raw = np.asarray(self.src.read_depth(f.depth_path), dtype=np.float32)
+            if raw.shape != tuple(native_hw):
+                raise BadInput(f"depth is {raw.shape[1]}x{raw.shape[0]}, image is {native_hw[1]}x{native_hw[0]}",
+                               f.depth_path)
+            if imaging.has_distortion(f.distortion):
+                raise BadInput("dense depth of a distorted camera is not supported", f.depth_path)
+            raw = np.where(np.isfinite(raw) & (raw > 0) & (raw <= o.max_depth), raw, 0).astype(np.float32)
+            return imaging.resample_depth(raw, plan)
+        if not f.lidar:
+            missing.append("no depth source")
+            return None
+        pts_cam = []
+        T_world_cam = None if f.T_world_ego is None else f.T_world_ego @ f.T_ego_cam
+        for ref in f.lidar:
+            if not os.path.exists(ref.path):
+                missing.append(f"point cloud {ref.path} missing")
+                return None
+            pts = self.src.read_points(ref.path)
+            if ref.T_world_ego is not None and T_world_cam is not None:
+                # time-aware chain: sensor -> ego(t_lidar) -> world -> ego(t_cam) -> camera
+                T_cam_sensor = geometry.invert_se3(T_world_cam) @ ref.T_world_ego @ ref.T_ego_sensor
+            else:
+                T_cam_sensor = geometry.invert_se3(f.T_ego_cam) @ ref.T_ego_sensor
+            pts_cam.append(geometry.transform_points(T_cam_sensor, pts))
+        pts_cam = np.concatenate(pts_cam) if pts_cam else np.zeros((0, 3))
+        return geometry.project_to_depth(pts_cam, plan.K_out, plan.out_hw, o.min_depth, o.max_depth)
+
+    # ---------------------------------------------------------------- per-clip geometry
+
+    def _pose_ok(self, j):
+        T = self.frames[j].T_world_ego
+        return T is not None and geometry.is_finite_pose(T)
+
+    def _find_at(self, t_us: int) -> Optional[int]:
+        k = int(np.searchsorted(self._times, t_us))
+        best = None
+        for c in (k - 1, k):
+            if 0 <= c < len(self._times) and abs(int(self._times[c]) - t_us) <= TRAJ_TOLERANCE_S * 1e6:
+                if best is None or abs(int(self._times[c]) - t_us) < abs(int(self._times[best]) - t_us):
+                    best = c
+        return best
+
+    def _future_slots(self, c: int, count: int) -> list:
+        t0 = int(self._times[c])
+        return [self._find_at(t0 + int(round(TRAJ_STEP_S * 1e6 * k))) for k in range(1, count + 1)]
+
+    def _trajectory(self, c: int):
+        slots = self._future_slots(c, clipfmt.TRAJECTORY_POSES)
+        if not self._pose_ok(c) or any(s is None or not self._pose_ok(s) for s in slots):
+            return None
+        fut = np.stack([self.frames[s].T_world_ego for s in slots])
+        return geometry.trajectory_from_poses(fut, self.frames[c].T_world_ego, self.header.get("heading", "zyx"))
+
+    def _agents(self, c: int):
+        cur = self.frames[c]
+        if cur.agents is None or not self._pose_ok(c):
+            return None
+        slots = [c] + self._future_slots(c, clipfmt.TRAJECTORY_POSES)
+        ids = []
+        for s in slots:
+            if s is not None and self.frames[s].agents is not None:
+                ids.extend(t for t in self.frames[s].agents.track_ids if t not in ids)
+        col = {t: k for k, t in enumerate(ids)}
+        P1 = len(slots)
+        boxes = np.zeros((P1, len(ids), 7), np.float64)
+        valid = np.zeros((P1, len(ids)), bool)
+        T_cur_world = geometry.invert_se3(cur.T_world_ego)
+        yaw_cur = geometry.yaw_of(cur.T_world_ego, self.header.get("heading", "zyx"))
+        for p, s in enumerate(slots):
+            if s is None or self.frames[s].agents is None:
+                continue
+            a = self.frames[s].agents
+            if len(a.track_ids) == 0:
+                continue
+            b = np.asarray(a.boxes_world, dtype=np.float64).reshape(-1, 7)
+            k = np.array([col[t] for t in a.track_ids])
+            boxes[p, k, :3] = geometry.transform_points(T_cur_world, b[:, :3])
+            boxes[p, k, 3:6] = b[:, 3:6]
+            boxes[p, k, 6] = geometry.wrap_angle(b[:, 6] - yaw_cur)
+            valid[p, k] = True
+        return {"boxes": boxes.astype(np.float32), "valid": valid, "track_ids": np.array(ids, dtype=str)}
+
+    def _ego_status(self, c: int, trajectory):
+        s = self.frames[c].signals
+        vals = [s.get(k, np.nan) for k in ("vx", "vy", "ax", "ay", "steering", "yaw_rate")]
+        cmd = s.get("command")
+        if cmd is None:
+            cmd = geometry.driving_command_from_trajectory(trajectory)
+        status = np.array(list(vals) + list(np.asarray(cmd, np.float32)), np.float32)
+        valid = np.isfinite(status)
+        return status, valid
+
+    def _skip(self, reason: str, example: str):
+        self.skipped[reason] += 1
+        self.examples.setdefault(reason, example)
+
+    def clips(self, want_tokens=None):
+        """Yield encoded clips (ordered member dicts) of this stream."""
+        o = self.opts
+        F = o.n_frames
+        for seg in select_frames(self._times, o.step_s):
+            if len(seg) < F:
+                self._skip("segment shorter than a clip", f"{self.scene}/{self.camera}: {len(seg)} frames at "
+                           f"{o.step_s}s step, a clip needs {F}")
+                continue
+            for a in range(0, len(seg) - F + 1, o.stride):
+                idx = seg[a:a + F]
+                c = idx[o.n_obs - 1]
+                token = self.frames[c].token
+                if want_tokens is not None and token not in want_tokens:
+                    continue
+                clip = self._clip(idx, c)
+                if clip is not None:
+                    yield clip
+
+    def _clip(self, idx: list, c: int):
+        o = self.opts
+        frames = [self.frames[j] for j in idx]
+        prods = [self._product(j) for j in idx]
+        for k in range(o.n_obs):
+            if prods[k].jpeg is None or prods[k].depth_png is None:
+                self._skip("observed frame lacks sensor data",
+                           f"{self.scene}/{self.camera} frame {frames[k].token}: {'; '.join(prods[k].missing)}")
+                return None
+        trajectory = self._trajectory(c)
+        if trajectory is None and o.require_trajectory:
+            self._skip("trajectory unavailable (--require-trajectory)", f"{self.scene}/{self.camera} {frames[0].token}")
+            return None
+        F = len(idx)
+        pose_ok = [self._pose_ok(j) for j in idx]
+        nan44 = np.full((4, 4), np.nan)
+        T_world_ego = np.stack([f.T_world_ego if ok else nan44 for f, ok in zip(frames, pose_ok)])
+        T_ego_cam = np.stack([np.asarray(f.T_ego_cam, np.float64) for f in frames])
+        rel = geometry.relative_poses(T_world_ego @ T_ego_cam)
+        K_out = np.stack([p.K_out for p in prods])
+        hw = self._plan[1].out_hw
+        pose_enc = np.full((F, 9), np.nan)
+        ok_rel = np.isfinite(rel).all(axis=(1, 2))
+        if ok_rel.any():
+            pose_enc[ok_rel] = geometry.extrinsic_to_pose_encoding(rel[ok_rel], K_out[ok_rel], hw)
+        if pose_ok[self.opts.n_obs - 1]:
+            T_cur_ego = geometry.invert_se3(T_world_ego[o.n_obs - 1]) @ T_world_ego
+        else:
+            T_cur_ego = np.full((F, 4, 4), np.nan)
+        agents = self._agents(c)
+        status, status_valid = self._ego_status(c, trajectory)
+        image_av = [p.jpeg is not None for p in prods]
+        depth_av = [p.depth_png is not None for p in prods]
+        if not all(image_av) or not all(depth_av):
+            self.future_unavailable += 1
+        cur = self.frames[c]
+        h = self.header
+        meta = {
+            "schema_version": clipfmt.SCHEMA_VERSION, "source": h["source"], "split": h["split"],
+            "scene": str(self.scene), "camera": self.camera,
+            "key": clipfmt.sanitize_key(f"{self.scene}_{self.camera}_{cur.token}"),
+            "current_token": str(cur.token), "frame_tokens": [str(f.token) for f in frames],
+            "timestamps_us": [int(f.timestamp_us) for f in frames], "n_obs": o.n_obs, "n_fut": o.n_fut,
+            "step_s": o.step_s, "image_hw": [int(hw[0]), int(hw[1])], "ego_origin": h["ego_origin"],
+            "depth_kind": h["depth_kind"], "converter": h["converter"], "options_hash": h["options_hash"],
+            "time_source": h.get("time_source", "timestamp"),
+            "available": {"image": image_av, "depth": depth_av, "pose": pose_ok,
+                          "trajectory": trajectory is not None, "ego_status": bool(np.isfinite(status[0])),
+                          "agents": agents is not None},
+        }
+        arrays = {"intrinsics": K_out, "T_ego_cam": T_ego_cam, "rel_pose": rel, "pose_enc": pose_enc,
+                  "T_cur_ego": T_cur_ego,
+                  "trajectory": trajectory if trajectory is not None else np.full((8, 3), np.nan),
+                  "ego_status": status, "ego_status_valid": status_valid, "agents": agents}
+        return clipfmt.assemble_members(meta, arrays, [p.jpeg for p in prods], [p.depth_png for p in prods])

@@ -1,0 +1,136 @@
+"""Image-space operations of clip assembly: output-size planning, undistortion, resizing, depth resampling.
+
+Knows no dataset. Pixel centres are integer coordinates; intrinsics follow geometry.scale/crop_intrinsics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import geometry
+
+PATCH = 14  # ViT patch size: output heights are multiples of it
+DEFAULT_WIDTH = 518
+
+
+@dataclass(frozen=True)
+class OutputPlan:
+    """Integer crop (x0, y0, w, h) of the (undistorted) native image, then a resize to out_hw."""
+    crop: tuple
+    out_hw: tuple
+    K_out: np.ndarray
+
+    @property
+    def scale(self):
+        return (self.out_hw[1] / self.crop[2], self.out_hw[0] / self.crop[3])
+
+
+def _centred_crop(c: float, n: int, want: float) -> tuple:
+    """Integer window of length <= want inside [0, n) whose centre is as close as possible to pixel c."""
+    half = min(c + 0.5, n - (c + 0.5), want / 2)
+    length = max(1, int(np.floor(2 * half + 1e-9)))
+    start = int(np.rint(c + 0.5 - length / 2))
+    start = min(max(start, 0), n - length)
+    return start, length
+
+
+def plan_output(K, native_hw, width: int = DEFAULT_WIDTH, size=None, native: bool = False) -> OutputPlan:
+    """Plan the crop about the principal point and the resize to the model-ready size.
+
+    Args:
+        K: (3, 3) native (pinhole, undistorted) intrinsics.
+        native_hw: native (H, W).
+        width: output width (default 518); the height is the multiple of 14 nearest to width / aspect of the
+            principal-point-centred crop.
+        size: (W, H) fixed output size for every source: crop to that aspect ratio about the principal point,
+            then resize (overrides ``width``).
+        native: keep the native pixel grid: only the centring crop, no resampling.
+    Returns:
+        OutputPlan. The principal point of K_out is centred to within half a native pixel (integer crop).
+    """
+    H, W = int(native_hw[0]), int(native_hw[1])
+    cx, cy = float(K[0, 2]), float(K[1, 2])
+    if not (0 <= cx < W and 0 <= cy < H):
+        raise ValueError(f"principal point ({cx:.1f}, {cy:.1f}) lies outside the {W}x{H} image: "
+                         "intrinsics do not match the image size")
+    x0, wc = _centred_crop(cx, W, W)
+    y0, hc = _centred_crop(cy, H, H)
+    if native:
+        out_hw = (hc, wc)
+    else:
+        if size is not None:
+            out_w, out_h = int(size[0]), int(size[1])
+        else:
+            out_w = int(width)
+            out_h = max(PATCH, int(round(out_w * hc / wc / PATCH)) * PATCH)
+        aspect = out_w / out_h
+        if wc / hc > aspect:
+            x0, wc = _centred_crop(cx, W, hc * aspect)
+        else:
+            y0, hc = _centred_crop(cy, H, wc / aspect)
+        out_hw = (out_h, out_w)
+    K_out = geometry.crop_intrinsics(K, x0, y0)
+    K_out = geometry.scale_intrinsics(K_out, out_hw[1] / wc, out_hw[0] / hc)
+    return OutputPlan(crop=(x0, y0, wc, hc), out_hw=out_hw, K_out=K_out)
+
+
+class Undistorter:
+    """Undistort to the same pinhole K at native size; remap tables are built once per (K, distortion, size)."""
+
+    def __init__(self):
+        self._maps = {}
+
+    def __call__(self, image, K, distortion):
+        d = np.asarray(distortion, dtype=np.float64)
+        H, W = image.shape[:2]
+        key = (np.asarray(K, np.float64).tobytes(), d.tobytes(), H, W)
+        if key not in self._maps:
+            self._maps[key] = cv2.initUndistortRectifyMap(np.asarray(K, np.float64), d, None,
+                                                          np.asarray(K, np.float64), (W, H), cv2.CV_16SC2)
+        m1, m2 = self._maps[key]
+        return cv2.remap(image, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def has_distortion(distortion) -> bool:
+    return distortion is not None and bool(np.any(np.asarray(distortion, dtype=np.float64) != 0))
+
+
+def resample_image(image, plan: OutputPlan) -> np.ndarray:
+    x0, y0, wc, hc = plan.crop
+    crop = image[y0:y0 + hc, x0:x0 + wc]
+    H, W = plan.out_hw
+    if (H, W) == (hc, wc):
+        return np.ascontiguousarray(crop)
+    interp = cv2.INTER_AREA if W < wc else cv2.INTER_LINEAR
+    return cv2.resize(crop, (W, H), interpolation=interp)
+
+
+def resample_depth(depth, plan: OutputPlan, edge_ratio: float = 1.05) -> np.ndarray:
+    """Resample dense depth (0 = invalid) to the output grid without blending across depth edges.
+
+    Each output pixel centre maps to a sub-pixel source location. Where its 2x2 source neighbours are all
+    valid and within ``edge_ratio`` of each other the value is bilinear; elsewhere it is the nearest neighbour.
+    """
+    d = np.asarray(depth, dtype=np.float32)
+    x0, y0, wc, hc = plan.crop
+    H, W = plan.out_hw
+    if (H, W) == (hc, wc):
+        return np.ascontiguousarray(d[y0:y0 + hc, x0:x0 + wc])
+    u = (np.arange(W) + 0.5) * (wc / W) - 0.5 + x0
+    v = (np.arange(H) + 0.5) * (hc / H) - 0.5 + y0
+    mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
+    near = cv2.remap(d, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+    lin = cv2.remap(d, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    kernel = np.ones((2, 2), np.uint8)
+    # erode/dilate with a 2x2 kernel anchored at (0, 0) give the min/max over the pixel and its +x/+y
+    # neighbours, i.e. over the four samples bilinear interpolation at (floor(u), floor(v)) blends.
+    lo = cv2.erode(d, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    hi = cv2.dilate(d, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    fx = np.clip(np.floor(mx).astype(np.int64), 0, d.shape[1] - 1)
+    fy = np.clip(np.floor(my).astype(np.int64), 0, d.shape[0] - 1)
+    lo_s, hi_s = lo[fy, fx], hi[fy, fx]
+    smooth = (lo_s > 0) & (hi_s <= lo_s * edge_ratio)
+    return np.where(smooth, lin, near).astype(np.float32)

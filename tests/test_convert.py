@@ -1,0 +1,261 @@
+"""The conversion runner on a toy source built on the synthetic world: truth, resume, SIGKILL, failures,
+retry, partition and merge."""
+
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import gwdata
+from gwdata import geometry
+from gwdata.assembly import ClipOptions, select_frames
+from gwdata.convert import convert
+from gwdata.manifest import merge_manifests
+from gwdata.synth import World, nuscenes_cameras
+from tests import toy_source
+from tests.toy_source import write_toy_scene
+
+REPO = Path(__file__).resolve().parents[1]
+OPTS = ClipOptions(width=112)
+N_FRAMES = 12  # 6 s at 2 Hz -> 12 - 8 + 1 = 5 clips per scene
+
+
+@pytest.fixture(scope="module")
+def world():
+    return World(seed=0, duration_s=40.0)
+
+
+@pytest.fixture(scope="module")
+def camera():
+    return nuscenes_cameras(scale=0.1)[0]
+
+
+@pytest.fixture(scope="module")
+def raw(tmp_path_factory, world, camera):
+    root = tmp_path_factory.mktemp("toy_raw")
+    for k, t0 in enumerate([1.0, 9.0, 17.0]):
+        write_toy_scene(root, f"scene-{k}", world, camera, t0, N_FRAMES)
+    write_toy_scene(root, "scene-short", world, camera, 30.0, 5)
+    return root
+
+
+@pytest.fixture(scope="module")
+def converted(raw, tmp_path_factory):
+    out = tmp_path_factory.mktemp("toy_out")
+    summary = convert("toy", str(raw), out, OPTS, {"split": "train"}, workers=2, progress=False)
+    return out, summary
+
+
+def _copy_raw(raw, dest):
+    shutil.copytree(raw, dest)
+    return dest
+
+
+def test_select_frames_from_timestamps():
+    t = [0, 100_000, 200_000, 300_000, 400_000, 500_000, 1_000_000, 1_500_000, 3_100_000, 3_600_000]
+    assert select_frames(t, 0.5) == [[0, 5, 6, 7], [8, 9]]
+    ten_hz = [int(1e5 * k + 5e4) for k in range(50)]
+    seg = select_frames(ten_hz, 0.5)
+    assert seg[0] == list(range(0, 50, 5))  # every fifth frame, computed from the timestamps
+    assert all(len(s) == 1 for s in seg[1:])  # the tail frames 46..49 cannot start a 0.5 s chain
+    jitter = [0, 497_000, 1_004_000, 1_650_000, 2_150_000]
+    assert select_frames(jitter, 0.5) == [[0, 1, 2], [3, 4]]
+
+
+def test_converts_with_workers_and_matches_truth(converted, world, camera):
+    out, summary = converted
+    assert summary.failed == 0 and summary.errors == []
+    assert summary.skipped == 1  # scene-short
+    ds = gwdata.open_dataset(out)
+    assert len(ds) == 3 * (N_FRAMES - 8 + 1)
+    H, W = ds[0]["images"].shape[1:3]
+    assert W == 112 and H % 14 == 0
+    n_traj = 0
+    for i in range(len(ds)):
+        c = ds[i]
+        m = c["meta"]
+        t = np.array(m["timestamps_us"]) * 1e-6
+        T_world_ego = world.T_world_ego(t)
+        T_world_cam = T_world_ego @ camera.T_ego_cam
+        for f in range(1, 8):
+            want = geometry.invert_se3(T_world_cam[f]) @ T_world_cam[f - 1]
+            got = c["rel_pose"][f]
+            dR = got[:3, :3] @ want[:3, :3].T
+            angle = np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))
+            assert angle < 1e-6 and np.abs(got[:3, 3] - want[:3, 3]).max() < 1e-4
+        cur = geometry.invert_se3(T_world_ego[3]) @ T_world_ego
+        np.testing.assert_allclose(c["T_cur_ego"], cur, atol=1e-9)
+        # the trajectory needs 8 poses after the current frame inside the scene: only each scene's first clip
+        first = m["frame_tokens"][0].endswith("-000")
+        assert m["available"]["trajectory"] == first
+        if first:
+            n_traj += 1
+            fut = world.T_world_ego(t[3] + 0.5 * np.arange(1, 9))
+            np.testing.assert_allclose(c["trajectory"], geometry.trajectory_from_poses(fut, T_world_ego[3]),
+                                       atol=1e-4)
+        else:
+            assert np.isnan(c["trajectory"]).all()
+        st = world.ego_state(t[3])
+        np.testing.assert_allclose(c["ego_status"][:6], [st[k] for k in ("vx", "vy", "ax", "ay", "steering",
+                                                                       "yaw_rate")], atol=1e-5)
+        assert c["ego_status"][6:].sum() == 1 and c["ego_status_valid"].all()
+        assert c["ego_status"][9] == (0 if first else 1)  # the command rule needs the trajectory
+        # pose encoding decodes back to rel_pose and the stored intrinsics
+        T_dec, K_dec = geometry.pose_encoding_to_extrinsic(c["pose_enc"][1:].astype(np.float64), (H, W))
+        np.testing.assert_allclose(T_dec[:, :3, 3], c["rel_pose"][1:, :3, 3], atol=1e-5)
+        np.testing.assert_allclose(K_dec[:, 0, 0], c["intrinsics"][1:, 0, 0], rtol=1e-5)
+    assert n_traj == 3
+
+
+def test_depth_matches_world_at_lidar_pixels(converted, world, camera):
+    """Each stored LiDAR depth lies within the world's true depth range over that pixel's footprint.
+
+    At 112 px width one pixel spans ~0.7 m of ground depth at 10 m, so the test brackets the stored value by the
+    truth at the pixel's four corners instead of its centre (a point lands anywhere inside its pixel).
+    """
+    out, _ = converted
+    c = gwdata.open_dataset(out)[0]
+    t = np.array(c["meta"]["timestamps_us"]) * 1e-6
+    H, W = c["depth"].shape[1:]
+    inside, total = 0, 0
+    for f in range(8):
+        d = c["depth"][f]
+        v, u = np.nonzero(d)
+        cam = type(camera)(name="out", K=c["intrinsics"][f].astype(np.float64), width=W, height=H,
+                           T_ego_cam=camera.T_ego_cam)
+        corners = np.stack([world.depth_at_pixels(cam, t[f], np.stack([u + du, v + dv], 1).astype(np.float64))
+                            for du in (-0.5, 0.5) for dv in (-0.5, 0.5)])
+        ok = np.isfinite(corners).all(axis=0) & (corners.max(axis=0) < 1.5 * corners.min(axis=0))  # no edges
+        lo, hi = corners.min(axis=0) - 0.01, corners.max(axis=0) + 0.01
+        inside += int(np.sum(ok & (d[v, u] >= lo) & (d[v, u] <= hi)))
+        total += int(np.sum(ok))
+    assert total > 200
+    assert inside / total > 0.95, inside / total
+
+
+def test_rerun_reuses_everything_and_is_identical(raw, converted, tmp_path):
+    out, _ = converted
+    again = convert("toy", str(raw), out, OPTS, {"split": "train"}, workers=1, progress=False)
+    assert again.converted == 0 and again.reused == 4
+    fresh = tmp_path / "fresh"
+    convert("toy", str(raw), fresh, OPTS, {"split": "train"}, workers=1, progress=False)
+    _assert_same_output(out, fresh)
+
+
+def _assert_same_output(a, b):
+    ma = json.loads((Path(a) / "manifest.json").read_text())
+    assert (Path(a) / "manifest.json").read_bytes() == (Path(b) / "manifest.json").read_bytes()
+    assert (Path(a) / "index.parquet").read_bytes() == (Path(b) / "index.parquet").read_bytes()
+    for s in ma["shards"]:
+        assert (Path(a) / s["path"]).read_bytes() == (Path(b) / s["path"]).read_bytes()
+    assert sorted(p.name for p in (Path(a) / "shards").iterdir()) == sorted(p.name for p in (Path(b) / "shards").iterdir())
+
+
+def _cli(raw, out, *extra):
+    code = ("import sys; sys.path.insert(0, %r); import tests.toy_source; from cli import main; "
+            "sys.argv = ['gwdata'] + sys.argv[1:]; main()" % str(REPO))
+    return [sys.executable, "-c", code, "convert", "toy", "--root", str(raw), "--out", str(out), "--width", "112",
+            "--no-progress", "--shard-clips", "4", *extra]
+
+
+def _wait_for(pred, timeout=60.0):
+    t0 = time.monotonic()
+    while not pred() and time.monotonic() - t0 < timeout:
+        time.sleep(0.01)
+
+
+def test_sigkill_at_any_moment_then_resume_is_byte_identical(raw, tmp_path):
+    ref = tmp_path / "ref"
+    subprocess.run(_cli(raw, ref, "--workers", "2"), check=True, capture_output=True)
+    out = tmp_path / "killed"
+    done = out / ".gwdata" / "done"
+    rng = random.Random(1)
+    hits = 0
+    # kill at start-up, mid-scene with 1 and 2 scenes done, and once every scene is done (packing shards)
+    for target in (0, 1, 2, 4):
+        p = subprocess.Popen(_cli(raw, out, "--workers", "2"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)
+        _wait_for(lambda: p.poll() is not None or (done.exists() and len(list(done.iterdir())) >= target))
+        time.sleep(rng.uniform(0.0, 0.15))
+        hits += p.poll() is None
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        p.wait()
+    assert hits >= 3  # the kills really landed mid-run
+    r = subprocess.run(_cli(raw, out, "--workers", "2"), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    _assert_same_output(ref, out)
+    assert not list(out.rglob("*.tmp-*"))
+
+
+def test_failure_isolation_and_retry(raw, tmp_path):
+    root = _copy_raw(raw, tmp_path / "raw")
+    good = (root / "scene-1" / "lidar" / "3.npy").read_bytes()
+    (root / "scene-1" / "lidar" / "3.npy").write_bytes(good[:50])  # truncated
+    out = tmp_path / "out"
+    r = subprocess.run(_cli(root, out), capture_output=True, text=True)
+    assert r.returncode == 1
+    assert "scene-1" in r.stdout and "3.npy" in r.stdout
+    lines = [json.loads(x) for x in (out / "failures.jsonl").read_text().splitlines()]
+    kinds = {x["scene"]: x["kind"] for x in lines}
+    assert kinds == {"scene-1": "error", "scene-short": "skip"}
+    err = next(x for x in lines if x["scene"] == "scene-1")
+    assert err["stage"] == "assemble" and "3.npy" in err["error"] and "Traceback" in err["traceback"]
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["failed_scenes"] == ["scene-1"] and m["totals"]["clips"] == 10
+    done_before = {p.name: p.stat().st_mtime_ns for p in (out / ".gwdata" / "done").iterdir()}
+    # fix the file; --retry-failed redoes only that scene
+    (root / "scene-1" / "lidar" / "3.npy").write_bytes(good)
+    s = convert("toy", str(root), out, OPTS, {"split": None, "cameras": None}, retry_failed=True, progress=False,
+                max_shard_clips=4)
+    assert s.converted == 1 and s.failed == 0
+    done_after = {p.name: p.stat().st_mtime_ns for p in (out / ".gwdata" / "done").iterdir()}
+    assert {k for k in done_after if done_before.get(k) != done_after[k]} == {"scene-1.json"}
+    assert gwdata.open_dataset(out).manifest["totals"]["clips"] == 15
+    assert [json.loads(x)["scene"] for x in (out / "failures.jsonl").read_text().splitlines()] == ["scene-short"]
+
+
+def test_partition_and_merge_equal_the_whole(raw, converted, tmp_path):
+    out, _ = converted
+    parts = []
+    for i in range(2):
+        p = tmp_path / f"part{i}"
+        convert("toy", str(raw), p, OPTS, {"split": "train"}, partition=f"{i}/2", workers=1, progress=False)
+        parts.append(p)
+    scenes = [set(gwdata.open_dataset(p).index.column("scene").to_pylist()) for p in parts]
+    assert scenes[0] and scenes[1] and not scenes[0] & scenes[1]
+    merged = merge_manifests(parts, tmp_path / "merged")
+    whole = gwdata.open_dataset(out)
+    m = gwdata.open_dataset(tmp_path / "merged")
+    assert merged["totals"]["clips"] == len(whole)
+    by_key = {c["meta"]["key"]: c for c in m}
+    assert set(by_key) == set(whole.keys)
+    for c in whole:
+        np.testing.assert_array_equal(by_key[c["meta"]["key"]]["depth"], c["depth"])
+
+
+def test_options_change_redoes_scenes(raw, tmp_path):
+    out = tmp_path / "o"
+    convert("toy", str(raw), out, ClipOptions(width=112), {"split": None}, workers=1, progress=False,
+            limit_scenes=1)
+    s = convert("toy", str(raw), out, ClipOptions(width=84), {"split": None}, workers=1, progress=False,
+                limit_scenes=1)
+    assert s.converted == 1 and s.reused == 0
+    assert gwdata.open_dataset(out)[0]["images"].shape[2] == 84
+
+
+def test_bad_options_are_one_line_errors(raw, tmp_path):
+    r = subprocess.run(_cli(raw, tmp_path / "x", "--partition", "3/2"), capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "partition" in r.stderr
+    r = subprocess.run(_cli(raw, tmp_path / "x", "--max-depth", "400"), capture_output=True, text=True)
+    assert r.returncode == 2 and "max-depth" in r.stderr and "Traceback" not in r.stderr

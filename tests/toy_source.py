@@ -1,0 +1,88 @@
+"""A toy source for runner tests: the synthetic world written in a minimal native layout, and its reader.
+
+Layout: ``ROOT/<scene>/frames.json`` (timestamps, poses, calibration, signals, agents) plus
+``images/<i>.png`` and ``lidar/<i>.npy`` (points in the LiDAR frame, taken 30 ms after the camera, with their own
+ego pose, so the runner's time-aware projection chain is exercised).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from gwdata.errors import BadInput, SkipScene
+from gwdata.sources import register
+from gwdata.sources.base import AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo
+
+LIDAR_DELAY_S = 0.03
+T_EGO_LIDAR = np.array([[0.0, 1, 0, 0.9], [-1, 0, 0, 0], [0, 0, 1, 1.8], [0, 0, 0, 1]])  # x right, y forward
+
+
+def write_toy_scene(root, scene: str, world, camera, t0: float, n_frames: int, dt: float = 0.5):
+    """Render ``n_frames`` of ``world`` through ``camera`` starting at t0 into ROOT/scene."""
+    folder = Path(root) / scene
+    (folder / "images").mkdir(parents=True, exist_ok=True)
+    (folder / "lidar").mkdir(parents=True, exist_ok=True)
+    frames = []
+    for i in range(n_frames):
+        t = t0 + i * dt
+        rgb, _ = world.render(camera, t)
+        cv2.imwrite(str(folder / "images" / f"{i}.png"), rgb[..., ::-1])
+        tl = t + LIDAR_DELAY_S
+        pts = world.lidar_sweep(T_EGO_LIDAR, tl, channels=32, azimuth_steps=720)
+        np.save(folder / "lidar" / f"{i}.npy", pts[:, :3].astype(np.float32))
+        st = world.ego_state(t)
+        agents = world.agents(t)
+        frames.append({
+            "token": f"{scene}-{i:03d}", "timestamp_us": int(round(t * 1e6)),
+            "T_world_ego": world.T_world_ego(t).tolist(), "T_world_ego_lidar": world.T_world_ego(tl).tolist(),
+            "signals": {k: float(st[k]) for k in ("vx", "vy", "ax", "ay", "steering", "yaw_rate")},
+            "agents": [{"id": a.track_id, "box": [*map(float, a.center), *map(float, a.size), float(a.yaw)]}
+                       for a in agents],
+        })
+    meta = {"K": camera.K.tolist(), "hw": [camera.height, camera.width], "T_ego_cam": camera.T_ego_cam.tolist(),
+            "T_ego_lidar": T_EGO_LIDAR.tolist(), "frames": frames}
+    (folder / "frames.json").write_text(json.dumps(meta))
+    return meta
+
+
+@register
+class ToySource(Source):
+    info = SourceInfo(name="toy", version="1", ego_origin="rear_axle_ground", depth_kind="lidar",
+                      default_camera="CAM", cameras=("CAM",), description="the toy test layout")
+
+    def list_scenes(self):
+        root = Path(self.root)
+        return [SceneTask(scene=p.name, payload=str(p)) for p in sorted(root.iterdir()) if p.is_dir()]
+
+    @classmethod
+    def load_scene(cls, task, options):
+        folder = Path(task.payload)
+        try:
+            meta = json.loads((folder / "frames.json").read_text())
+        except (OSError, ValueError) as e:
+            raise BadInput(f"cannot read frames table ({e})", folder / "frames.json") from None
+        if len(meta["frames"]) < 2:
+            raise SkipScene(f"scene {task.scene} has fewer than 2 frames")
+        K = np.array(meta["K"])
+        T_ego_cam = np.array(meta["T_ego_cam"])
+        T_ego_lidar = np.array(meta["T_ego_lidar"])
+        frames = []
+        for i, f in enumerate(meta["frames"]):
+            frames.append(FrameRecord(
+                token=f["token"], timestamp_us=f["timestamp_us"], image_path=str(folder / "images" / f"{i}.png"),
+                K=K, T_ego_cam=T_ego_cam, T_world_ego=np.array(f["T_world_ego"]), image_hw=tuple(meta["hw"]),
+                lidar=[LidarRef(str(folder / "lidar" / f"{i}.npy"), T_ego_lidar, np.array(f["T_world_ego_lidar"]))],
+                signals={**f["signals"], "command": None},
+                agents=AgentBoxes([a["id"] for a in f["agents"]], np.array([a["box"] for a in f["agents"]]))))
+        return SceneData(scene=task.scene, streams={"CAM": frames}, split="train")
+
+    @classmethod
+    def read_points(cls, path):
+        try:
+            return np.load(path, allow_pickle=False).astype(np.float64)
+        except (OSError, ValueError) as e:
+            raise BadInput(f"point cloud cannot be read ({e})", path) from None
