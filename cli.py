@@ -13,6 +13,7 @@ import click
 import numpy as np
 
 from gwdata.errors import GwdataError
+from gwdata.mix_command import mix
 
 
 class _Group(click.Group):
@@ -210,15 +211,7 @@ def manifest_verify(path):
     click.echo("all checksums match")
 
 
-def _register_optional_commands():
-    try:
-        from gwdata.mix_command import mix
-    except ImportError:
-        return
-    cli.add_command(mix)
-
-
-_register_optional_commands()
+cli.add_command(mix)
 
 
 def main():

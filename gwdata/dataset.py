@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
 
 from . import clip as clipfmt
 from .manifest import load_index, load_manifest
@@ -33,7 +34,12 @@ class ClipDataset:
         self._shard_paths = [str(self.folder / s) for s in self._shard_names]
         names = self.index.column("member_names").combine_chunks()
         self._row_start = names.offsets.to_numpy()
-        self._names = names.values.to_pylist()
+        # member names repeat in every clip: keep one small vocabulary and an int code per member, so a
+        # million-clip index costs a few arrays instead of millions of Python strings in every worker
+        coded = pc.dictionary_encode(names.values)
+        self._vocab = coded.dictionary.to_pylist()
+        self._name_codes = coded.indices.to_numpy()
+        self._wanted_codes = np.array([self._wanted(n) for n in self._vocab], dtype=bool)
         self._offsets = self.index.column("member_offsets").combine_chunks().values.to_numpy()
         self._sizes = self.index.column("member_sizes").combine_chunks().values.to_numpy()
         self.keys = self.index.column("key").to_pylist()
@@ -56,9 +62,9 @@ class ClipDataset:
         path = self._shard_paths[self._shard_codes[i]]
         out = {}
         for j in range(self._row_start[i], self._row_start[i + 1]):
-            name = self._names[j]
-            if self._wanted(name):
-                out[name] = self._reader.read(path, int(self._offsets[j]), int(self._sizes[j]))
+            code = self._name_codes[j]
+            if self._wanted_codes[code]:
+                out[self._vocab[code]] = self._reader.read(path, int(self._offsets[j]), int(self._sizes[j]))
         return out
 
     def __getitem__(self, i: int) -> dict:

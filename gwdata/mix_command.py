@@ -1,0 +1,44 @@
+"""``gwdata mix``: write a mix manifest and print its plan (registered in cli.py with ``cli.add_command(mix)``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .errors import GwdataError
+
+
+@click.command("mix")
+@click.argument("manifests", nargs=-1, required=True, type=click.Path())
+@click.option("--ratio", required=True,
+              help="Weights: positional '10:10:1:1' (manifest order) or named 'openscene=10,nuscenes=10,...' "
+                   "(names are the manifests' source fields). Integers, decimals or fractions.")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False),
+              help="Mix manifest to write, e.g. manifests/stage1.mix.json.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0, (1 << 63) - 1),
+              help="Seed of the per-pass clip permutations.")
+@click.option("--epoch-clips", type=click.IntRange(min=1), default=None,
+              help="Epoch length in clips (default: the total clips of all sources).")
+@click.option("--epoch-source", default=None, metavar="NAME",
+              help="Make one epoch one pass over this source (the shortest epoch holding each of its clips once).")
+@click.option("--split", default=None,
+              help="Required split of every source; a source folder holding SPLIT/manifest.json selects it.")
+def mix(manifests, ratio, out, seed, epoch_clips, epoch_source, split):
+    """Mix converted datasets at an exact ratio: write a mix manifest for gwdata.mix.MixDataset.
+
+    MANIFESTS are dataset folders or their manifest.json files. Every prefix of every epoch holds each source
+    within one clip of its weight; small sources repeat with a fresh order per pass.
+    """
+    from . import mix as mixlib
+
+    if epoch_clips is not None and epoch_source is not None:
+        raise click.ClickException("give --epoch-clips or --epoch-source, not both")
+    try:
+        m = mixlib.write_mix(list(manifests), ratio, out, seed=seed, epoch_clips=epoch_clips,
+                             epoch_source=epoch_source, split=split)
+    except GwdataError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"wrote {Path(out)} ({len(m.names)} sources, split {m.doc.get('split')})")
+    for line in m.plan_lines():
+        click.echo(line)
