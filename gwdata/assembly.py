@@ -155,13 +155,17 @@ class StreamAssembler:
             missing.append(f"image {f.image_path or '(none)'} missing")
         else:
             image = self.src.read_image(f.image_path)
-            if imaging.has_distortion(f.distortion):
-                image = self._undistort(image, f.K, f.distortion)
         hw = self._native_hw(f, image) or self._stream_hw()
         if hw is None:
             raise BadInput(f"no image of camera {self.camera} exists to take the native size from")
         plan = self._plan_for(f, hw)
-        jpeg = clipfmt.encode_jpeg(imaging.resample_image(image, plan)) if image is not None else None
+        jpeg = None
+        if image is not None:
+            if imaging.has_distortion(f.distortion):
+                out = self._undistort(image, f.K, f.distortion, plan)
+            else:
+                out = imaging.resample_image(image, plan)
+            jpeg = clipfmt.encode_jpeg(out)
         depth = self._depth(f, plan, hw, missing)
         prod = FrameProduct(jpeg, clipfmt.encode_depth_png(depth) if depth is not None else None, plan.K_out,
                             missing)
@@ -291,6 +295,8 @@ class StreamAssembler:
                 continue
             for a in range(0, len(seg) - F + 1, o.stride):
                 idx = seg[a:a + F]
+                for j in [j for j in self._cache if j < idx[0]]:
+                    del self._cache[j]  # windows only move forward: bound memory on long logs
                 c = idx[o.n_obs - 1]
                 token = self.frames[c].token
                 if want_tokens is not None and token not in want_tokens:

@@ -117,8 +117,10 @@ def convert_scene(job: dict) -> dict:
         if writer.clips == 0:
             writer.abort()
             writer = None
-            reason = "; ".join(f"{v}" for v in examples.values()) or "no clips"
-            record.update(status="skipped", clips=0, part=None, sha256=None, reason=reason)
+            # no clip and no skip reason: e.g. a scene filter selects nothing here; not a failure or a skip
+            status = "skipped" if examples else "empty"
+            record.update(status=status, clips=0, part=None, sha256=None,
+                          reason="; ".join(examples.values()) or "no clip selected")
         else:
             n = writer.clips
             digest = writer.close()
@@ -259,7 +261,7 @@ def _run_jobs(jobs, workers, progress, summary, done):
     t0 = time.monotonic()
 
     def account(rec):
-        if rec["status"] in ("done", "skipped"):
+        if rec["status"] in ("done", "skipped", "empty"):
             done[rec["scene"]] = rec
             summary.converted += rec["status"] == "done"
             summary.frames += rec.get("frames", 0)

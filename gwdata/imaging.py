@@ -78,20 +78,32 @@ def plan_output(K, native_hw, width: int = DEFAULT_WIDTH, size=None, native: boo
 
 
 class Undistorter:
-    """Undistort to the same pinhole K at native size; remap tables are built once per (K, distortion, size)."""
+    """Undistort straight onto the output grid of a plan: one remap, no full-resolution intermediate.
+
+    The remap samples the distorted source at up to twice the output resolution (never finer than the native
+    crop) and an area resize brings it to the output size, so downscaling does not alias. The result is the
+    pinhole image of ``plan.K_out``. Remap tables are built once per (K, distortion, plan).
+    """
+
+    OVERSAMPLE = 2.0
 
     def __init__(self):
         self._maps = {}
 
-    def __call__(self, image, K, distortion):
+    def __call__(self, image, K, distortion, plan: "OutputPlan"):
+        K = np.asarray(K, np.float64)
         d = np.asarray(distortion, dtype=np.float64)
-        H, W = image.shape[:2]
-        key = (np.asarray(K, np.float64).tobytes(), d.tobytes(), H, W)
+        H, W = plan.out_hw
+        x0, y0, wc, hc = plan.crop
+        m = max(1.0, min(self.OVERSAMPLE, wc / W, hc / H))
+        Wm, Hm = int(round(W * m)), int(round(H * m))
+        key = (K.tobytes(), d.tobytes(), plan.crop, plan.out_hw, image.shape[:2])
         if key not in self._maps:
-            self._maps[key] = cv2.initUndistortRectifyMap(np.asarray(K, np.float64), d, None,
-                                                          np.asarray(K, np.float64), (W, H), cv2.CV_16SC2)
+            K_mid = geometry.scale_intrinsics(geometry.crop_intrinsics(K, x0, y0), Wm / wc, Hm / hc)
+            self._maps[key] = cv2.initUndistortRectifyMap(K, d, None, K_mid, (Wm, Hm), cv2.CV_16SC2)
         m1, m2 = self._maps[key]
-        return cv2.remap(image, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        mid = cv2.remap(image, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return mid if (Hm, Wm) == (H, W) else cv2.resize(mid, (W, H), interpolation=cv2.INTER_AREA)
 
 
 def has_distortion(distortion) -> bool:

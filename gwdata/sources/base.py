@@ -137,7 +137,7 @@ class Source:
     @classmethod
     def read_image(cls, path) -> np.ndarray:
         """RGB uint8 (H, W, 3); alpha dropped. Raises BadInput naming the file when it cannot be decoded."""
-        data = _read_file(path)
+        data = read_bytes(path)
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise BadInput("image is truncated or not a decodable image", path)
@@ -154,7 +154,8 @@ class Source:
         raise NotImplementedError(f"{cls.__name__} has no dense-depth reader")
 
 
-def _read_file(path) -> bytes:
+def read_bytes(path) -> bytes:
+    """A raw input file's bytes; a missing or unreadable file raises BadInput naming it."""
     try:
         with open(path, "rb") as f:
             return f.read()
@@ -180,3 +181,6 @@ def fill_motion_from_poses(frames: list) -> None:
         for name in ("vx", "vy", "ax", "ay", "yaw_rate"):
             if not np.isfinite(s.get(name, NAN)):
                 s[name] = m[name]
+
+
+_read_file = read_bytes  # TEMP alias while the DGP reader moves to read_bytes

@@ -1,0 +1,536 @@
+"""OpenScene v1.1 / NAVSIM source: one log pickle per nuPlan log plus sensor blobs (format sheet openscene.md).
+
+Layout (either naming is accepted; ``navsim_logs`` wins when both hold the split)::
+
+    ROOT/meta_datas/<split>/<log>.pkl   or   ROOT/navsim_logs/<split>/<log>.pkl
+    ROOT/sensor_blobs/<split>/<log>/CAM_*/<16hex>.jpg, MergedPointCloud/<16hex>.pcd
+
+One scene = one log (scene id = log name); its task payload is the pickle path. ``load_scene`` reads the pickle
+with the allow-list unpickler (downloaded pickles are untrusted) and maps every 2 Hz frame onto one
+FrameRecord per selected camera:
+
+- token = the frame's ``token`` (nuPlan lidar_pc token), so a clip's current-frame token is the NAVSIM scene
+  token (NAVSIM's scene id is ``frames[3]['token']``, the last history frame);
+- T_world_ego from ``ego2global_translation`` / ``ego2global_rotation`` ([w, x, y, z]), float64;
+- T_ego_cam (camera -> ego) from ``cams[c]['sensor2lidar_rotation' / '_translation']``: despite the name this is
+  camera -> ego because the merged lidar frame is the ego frame (sheet §2, navsim #71);
+- K = ``cam_intrinsic``; distortion = ``distortion`` (OpenCV k1, k2, p1, p2, k3): the assembly undistorts to the
+  same K, so images and projected LiDAR follow one pinhole model;
+- depth = the MergedPointCloud, already in the ego frame: LidarRef(T_ego_sensor = identity, T_world_ego = None)
+  so points go through inv(T_ego_cam) only. ``lidar2ego`` is checked to be the identity and never applied;
+- ego status: vx, vy, ax, ay = ``ego_dynamic_state``; yaw rate = ``can_bus[15]``; steering unknown; command =
+  ``driving_command`` one-hot [left, straight, right, unknown];
+- agents from ``anns``: boxes in the ego frame with yaw relative to the ego yaw (pyquaternion yaw, not wrapped),
+  mapped to world boxes with the same yaw convention (SourceInfo.heading = "pyquaternion").
+
+Frame gaps (OpenScene drops frames with missing sensors) are left to the assembly's timestamp rule. Missing
+blobs (navtrain ships only history + current frames) keep their would-be paths so the assembly flags them.
+
+Scene filters (``--scene-filter``): a NAVSIM scene-filter YAML (``tokens``, ``log_names``) or a plain text list of
+tokens. ``log_names`` restricts the logs; ``tokens`` become SceneData.want_tokens (clips are emitted only when
+their current frame's token is listed). NAVSIM's other filter keys (num_history_frames, num_future_frames,
+frame_interval, has_route, max_scenes) are not applied: clip length and stride are the common clip options.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import click
+import numpy as np
+
+from .. import geometry
+from ..errors import BadInput, GwdataError
+from . import pcd, safe_pickle
+from .base import AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo, unknown_signals
+
+CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
+LOG_DIRS = ("navsim_logs", "meta_datas")  # NAVSIM naming, OpenScene naming
+BLOB_DIR = "sensor_blobs"
+
+# can_bus (18,) as OpenScene's writer builds it (helpers/canbus.py): [0:3] x y z, [3:7] qw qx qy qz (global),
+# [7:10] acceleration x y z, [10:13] velocity x y z, [13:16] angular rate x y z (ego-local), [16:18] zeros.
+# The yaw rate is the angular rate about the ego z axis: index 15 (14 is the pitch rate about y).
+CAN_BUS_LEN = 18
+CAN_BUS_YAW_RATE = 15
+
+_IDENTITY_ATOL = 1e-4  # lidar2ego must be the identity to this tolerance (m, quaternion components)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Scene filters
+
+
+@dataclass(frozen=True)
+class SceneFilter:
+    """Parsed scene filter: tokens / log_names None = no restriction; digest = sha256 of the file bytes."""
+    path: str
+    tokens: Optional[frozenset]
+    log_names: Optional[tuple]
+    digest: str
+    ignored_keys: tuple = ()
+
+
+_FILTER_CACHE: dict = {}  # parsed in the parent by list_scenes; forked workers inherit it (no re-parse per log)
+
+_NAVSIM_KEYS_IGNORED = ("num_history_frames", "num_future_frames", "frame_interval", "has_route", "max_scenes")
+
+
+def _scalar(text: str):
+    """A YAML plain/quoted scalar as str, or None for null/~/empty."""
+    t = text.strip()
+    if len(t) >= 2 and t[0] == t[-1] and t[0] in "'\"":
+        return t[1:-1]
+    if t in ("", "null", "Null", "NULL", "~"):
+        return None
+    return t
+
+
+def _strip_comment(line: str) -> str:
+    """Drop a ``# comment`` that is outside quotes (YAML: '#' preceded by whitespace or at line start)."""
+    quote = None
+    for i, ch in enumerate(line):
+        if quote:
+            if ch == quote:
+                quote = None
+        elif ch in "'\"":
+            quote = ch
+        elif ch == "#" and (i == 0 or line[i - 1] in " \t"):
+            return line[:i]
+    return line
+
+
+def parse_flat_yaml(text: str, path="<yaml>") -> dict:
+    """Minimal reader of the flat YAML NAVSIM scene filters use: ``key: scalar`` and ``key:`` + ``- item`` lists.
+
+    Anything else (nesting, flow lists, multi-line scalars) raises ValueError, so the caller can fall back to a
+    full YAML parser.
+    """
+    out, current = {}, None
+    for raw in text.splitlines():
+        line = _strip_comment(raw).rstrip()
+        if not line.strip() or line.strip() == "---":
+            continue
+        stripped = line.lstrip()
+        if stripped.startswith("- ") or stripped == "-":
+            if current is None:
+                raise ValueError(f"{path}: list item outside a key: {raw.strip()[:60]!r}")
+            if out[current] is None:
+                out[current] = []
+            out[current].append(_scalar(stripped[1:]))
+            continue
+        if line[0] in " \t" or ":" not in line:
+            raise ValueError(f"{path}: unsupported YAML line {raw.strip()[:60]!r}")
+        key, _, value = line.partition(":")
+        key = key.strip()
+        value = value.strip()
+        if value.startswith(("[", "{", "|", ">", "&", "*", "!")):
+            raise ValueError(f"{path}: unsupported YAML value for {key!r}")
+        out[key] = _scalar(value)
+        current = key if out[key] is None else None
+    return out
+
+
+def _parse_yaml(text: str, path) -> dict:
+    try:
+        return parse_flat_yaml(text, path)
+    except ValueError as flat_error:
+        try:
+            import yaml  # optional: only for filters the flat reader does not cover
+        except ImportError:
+            raise BadInput(f"scene filter is not the flat YAML this reader handles ({flat_error}); "
+                           "install PyYAML to read it", path) from None
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise BadInput(f"scene filter is not valid YAML ({str(e).splitlines()[0]})", path) from None
+        if not isinstance(data, dict):
+            raise BadInput("scene filter YAML is not a mapping", path) from None
+        return data
+
+
+def _looks_like_yaml(path: str, text: str) -> bool:
+    if path.lower().endswith((".yaml", ".yml")):
+        return True
+    return any(":" in _strip_comment(line) for line in text.splitlines())
+
+
+def _str_list(value, key, path) -> Optional[list]:
+    if value is None:
+        return None
+    if not isinstance(value, (list, tuple)):
+        raise BadInput(f"scene filter {key!r} is not a list", path)
+    items = [str(v).strip() for v in value if v is not None and str(v).strip()]
+    return items
+
+
+def load_scene_filter(path) -> SceneFilter:
+    """Read a NAVSIM scene-filter YAML or a plain token list (one token a line, '#' comments). Cached."""
+    path = str(path)
+    try:
+        st = os.stat(path)
+        key = (os.path.realpath(path), st.st_mtime_ns, st.st_size)
+    except OSError:
+        raise BadInput("scene filter file is missing", path) from None
+    if key in _FILTER_CACHE:
+        return _FILTER_CACHE[key]
+    with open(path, "rb") as f:
+        data = f.read()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise BadInput("scene filter is not UTF-8 text", path) from None
+    ignored = ()
+    if _looks_like_yaml(path, text):
+        cfg = _parse_yaml(text, path)
+        tokens = _str_list(cfg.get("tokens"), "tokens", path)
+        logs = _str_list(cfg.get("log_names"), "log_names", path)
+        ignored = tuple(k for k in _NAVSIM_KEYS_IGNORED if cfg.get(k) is not None)
+    else:
+        tokens = [t for t in (_strip_comment(line).strip() for line in text.splitlines()) if t]
+        logs = None
+    filt = SceneFilter(path=path, tokens=None if tokens is None else frozenset(tokens),
+                       log_names=None if logs is None else tuple(dict.fromkeys(logs)),
+                       digest=hashlib.sha256(data).hexdigest(), ignored_keys=ignored)
+    _FILTER_CACHE[key] = filt
+    return filt
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Small readers
+
+
+def jpeg_size(path) -> Optional[tuple]:
+    """(H, W) from a JPEG's SOF marker without decoding; None when the header cannot be parsed."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read(1 << 16)
+    except OSError:
+        return None
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        seg_len = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            h = int.from_bytes(data[i + 5:i + 7], "big")
+            w = int.from_bytes(data[i + 7:i + 9], "big")
+            return (h, w) if h > 0 and w > 0 else None
+        i += 2 + seg_len
+    return None
+
+
+def parse_cameras(value) -> list:
+    """--cameras: None -> [CAM_F0]; 'all' -> the eight cameras; else a comma-separated list of names."""
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return [OpenSceneSource.info.default_camera]
+    names = value if isinstance(value, (list, tuple)) else str(value).split(",")
+    names = [n.strip().upper() for n in names if n.strip()]
+    if names == ["ALL"]:
+        return list(CAMERAS)
+    unknown = [n for n in names if n not in CAMERAS]
+    if unknown:
+        raise GwdataError(f"unknown OpenScene camera(s) {', '.join(unknown)}; known: {', '.join(CAMERAS)} or all")
+    return list(dict.fromkeys(names))
+
+
+def _relpath(value, what: str) -> str:
+    """A pickle-stored blob path, checked to be relative and not to climb out of sensor_blobs/<split>/."""
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{what} is not a non-empty string")
+    p = value.replace("\\", "/")
+    if p.startswith("/") or ".." in p.split("/"):
+        raise ValueError(f"{what} {value!r} is not a path relative to sensor_blobs/<split>/")
+    return p
+
+
+def _array(value, shape, what: str) -> np.ndarray:
+    """A finite float64 array of exactly ``shape`` (a vector may come as a list or an (1, n) array)."""
+    a = np.asarray(value, dtype=np.float64)
+    if len(shape) == 1 and a.size == shape[0]:
+        a = a.reshape(shape)
+    if a.shape != shape:
+        raise ValueError(f"{what} has shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} is not finite")
+    return a
+
+
+def _pose(frame: dict) -> np.ndarray:
+    """T_world_ego (4, 4) float64 from ego2global_translation and the [w, x, y, z] ego2global_rotation."""
+    t = _array(frame["ego2global_translation"], (3,), "ego2global_translation")
+    q = _array(frame["ego2global_rotation"], (4,), "ego2global_rotation")
+    if abs(np.linalg.norm(q) - 1) > 1e-3:
+        raise ValueError(f"ego2global_rotation {q.tolist()} is not a unit quaternion")
+    return geometry.make_se3(geometry.quat_wxyz_to_matrix(q), t)
+
+
+def _check_lidar2ego(frame: dict) -> None:
+    """The MergedPointCloud is in the ego frame: lidar2ego must be the identity (sheet §5). Never applied."""
+    if "lidar2ego_translation" in frame:
+        t = _array(frame["lidar2ego_translation"], (3,), "lidar2ego_translation")
+        if np.abs(t).max() > _IDENTITY_ATOL:
+            raise ValueError(f"lidar2ego_translation {t.tolist()} is not zero: MergedPointCloud is assumed to "
+                             "be in the ego frame (format sheet §5)")
+    if "lidar2ego_rotation" in frame:
+        q = _array(frame["lidar2ego_rotation"], (4,), "lidar2ego_rotation")
+        if min(np.abs(q - [1, 0, 0, 0]).max(), np.abs(q + [1, 0, 0, 0]).max()) > _IDENTITY_ATOL:
+            raise ValueError(f"lidar2ego_rotation {q.tolist()} is not the identity: MergedPointCloud is assumed "
+                             "to be in the ego frame (format sheet §5)")
+    if "lidar2ego" in frame:
+        T = _array(frame["lidar2ego"], (4, 4), "lidar2ego")
+        if np.abs(T - np.eye(4)).max() > _IDENTITY_ATOL:
+            raise ValueError("lidar2ego is not the identity: MergedPointCloud is assumed to be in the ego frame")
+
+
+def _signals(frame: dict, notes: list, where: str) -> dict:
+    s = unknown_signals()
+    dyn = frame.get("ego_dynamic_state")
+    if dyn is not None:
+        d = np.asarray(dyn, dtype=np.float64).reshape(-1)
+        if d.size >= 4:
+            s["vx"], s["vy"], s["ax"], s["ay"] = (float(v) for v in d[:4])
+        else:
+            notes.append(f"{where}: ego_dynamic_state has {d.size} values, expected 4; velocity unknown")
+    can = frame.get("can_bus")
+    if can is not None:
+        c = np.asarray(can, dtype=np.float64).reshape(-1)
+        if c.size == CAN_BUS_LEN:
+            s["yaw_rate"] = float(c[CAN_BUS_YAW_RATE])
+        else:
+            notes.append(f"{where}: can_bus has {c.size} values, expected {CAN_BUS_LEN}; yaw rate unknown")
+    cmd = frame.get("driving_command")
+    if cmd is not None:
+        c = np.asarray(cmd, dtype=np.float64).reshape(-1)
+        if c.size == 4 and np.all(np.isfinite(c)) and np.all((c == 0) | (c == 1)) and c.sum() == 1:
+            s["command"] = c.astype(np.float32)
+        else:
+            # flagged invalid (NaN) rather than replaced by a command derived from the trajectory
+            s["command"] = np.full(4, np.nan, np.float32)
+            notes.append(f"{where}: driving_command {c.tolist()} is not a one-hot of 4; marked invalid")
+    return s
+
+
+def _agents(frame: dict, T_world_ego: np.ndarray, notes: list, where: str) -> Optional[AgentBoxes]:
+    """World boxes from ``anns`` (ego-frame boxes, yaw relative to the pyquaternion ego yaw). None = no anns."""
+    anns = frame.get("anns")
+    if anns is None:
+        return None
+    boxes = np.asarray(anns["gt_boxes"], dtype=np.float64)
+    if boxes.size == 0:
+        boxes = boxes.reshape(0, 7)
+    if boxes.ndim != 2 or boxes.shape[1] != 7:
+        raise ValueError(f"anns.gt_boxes has shape {boxes.shape}, expected (N, 7)")
+    names = [str(n) for n in np.asarray(anns.get("gt_names", []), dtype=object).reshape(-1)]
+    tracks = [str(t) for t in anns["track_tokens"]]
+    if not (len(tracks) == len(boxes) and len(names) in (0, len(boxes))):
+        raise ValueError(f"anns lengths differ: {len(boxes)} boxes, {len(tracks)} track tokens, {len(names)} names")
+    if len(set(tracks)) != len(tracks):
+        keep = sorted({t: i for i, t in reversed(list(enumerate(tracks)))}.values())
+        notes.append(f"{where}: {len(tracks) - len(keep)} duplicate track tokens dropped (first kept)")
+        boxes, tracks = boxes[keep], [tracks[i] for i in keep]
+        names = [names[i] for i in keep] if names else names
+    world = boxes.copy()
+    world[:, :3] = geometry.transform_points(T_world_ego, boxes[:, :3])
+    # box yaw = world yaw - ego yaw, with NAVSIM's (pyquaternion) ego yaw; not wrapped (the assembly wraps)
+    world[:, 6] = boxes[:, 6] + float(geometry.yaw_of(T_world_ego, "pyquaternion"))
+    return AgentBoxes(track_ids=tracks, boxes_world=world, categories=names)
+
+
+def _camera_calibration(cam: dict, name: str):
+    """(K, T_ego_cam, distortion) of one ``cams`` entry."""
+    K = _array(cam["cam_intrinsic"], (3, 3), f"{name}.cam_intrinsic")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or np.abs(K[2] - [0, 0, 1]).max() > 1e-9:
+        raise ValueError(f"{name}.cam_intrinsic {K.tolist()} is not a pinhole matrix")
+    R = _array(cam["sensor2lidar_rotation"], (3, 3), f"{name}.sensor2lidar_rotation")
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-5 or np.linalg.det(R) <= 0:
+        raise ValueError(f"{name}.sensor2lidar_rotation is not a rotation matrix")
+    t = _array(cam["sensor2lidar_translation"], (3,), f"{name}.sensor2lidar_translation")
+    dist = cam.get("distortion")
+    d = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).reshape(-1)
+    if d.size not in (4, 5, 8, 12, 14) or not np.all(np.isfinite(d)):
+        raise ValueError(f"{name}.distortion {d.tolist()} is not an OpenCV coefficient vector")
+    # sensor2lidar_* is camera -> ego (sheet §2): p_ego = R p_cam + t
+    return K, geometry.make_se3(R, t), d
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The source
+
+
+class OpenSceneSource(Source):
+    info = SourceInfo(
+        name="openscene", version="1", ego_origin="rear_axle", depth_kind="lidar", default_camera="CAM_F0",
+        cameras=CAMERAS, heading="pyquaternion",
+        description="OpenScene v1.1 / NAVSIM logs (meta_datas or navsim_logs + sensor_blobs)")
+    cli_options = [
+        click.Option(["--scene-filter"], default=None, type=click.Path(exists=True, dir_okay=False),
+                     help="NAVSIM scene-filter YAML (tokens, log_names) or a text file of scene tokens: emit "
+                          "only clips whose current frame token is listed."),
+    ]
+
+    def __init__(self, root, options: dict):
+        super().__init__(root, options)
+        self.root = Path(root)
+        self.split = self._resolve_split(options.get("split"))
+        self.log_dir = self._log_dir(self.split)
+        self.blob_dir = self.root / BLOB_DIR / self.split
+        self.cameras = parse_cameras(options.get("cameras"))
+        sf = options.get("scene_filter")
+        self.scene_filter = load_scene_filter(sf) if sf else None
+
+    # ---------------------------------------------------------------- layout
+
+    def _splits(self) -> list:
+        found = set()
+        for d in LOG_DIRS:
+            base = self.root / d
+            if base.is_dir():
+                found.update(p.name for p in base.iterdir() if p.is_dir())
+        return sorted(found)
+
+    def _resolve_split(self, split) -> str:
+        splits = self._splits()
+        if not splits:
+            raise GwdataError(f"no {' or '.join(d + '/<split>/' for d in LOG_DIRS)} folder under the root "
+                              "(is this an OpenScene / NAVSIM data root?)", self.root)
+        if split:
+            if split not in splits:
+                raise GwdataError(f"split {split!r} not found; this root has {', '.join(splits)}", self.root)
+            return split
+        if len(splits) == 1:
+            return splits[0]
+        raise GwdataError(f"several splits ({', '.join(splits)}): pass --split", self.root)
+
+    def _log_dir(self, split) -> Path:
+        for d in LOG_DIRS:
+            p = self.root / d / split
+            if p.is_dir():
+                return p
+        raise GwdataError(f"no log folder for split {split!r}", self.root)
+
+    def split_name(self) -> str:
+        return self.split
+
+    def content_options(self) -> dict:
+        return {"split": self.split, "cameras": list(self.cameras),
+                "scene_filter": None if self.scene_filter is None else self.scene_filter.digest}
+
+    def startup_notes(self) -> list:
+        both = [d for d in LOG_DIRS if (self.root / d / self.split).is_dir()]
+        notes = [f"openscene: logs {self.log_dir} ({len(list(self.log_dir.glob('*.pkl')))} pickles), "
+                 f"blobs {self.blob_dir}, cameras {','.join(self.cameras)}"]
+        if len(both) > 1:
+            notes.append(f"openscene: both {' and '.join(both)} hold split {self.split}; "
+                         f"reading {self.log_dir.parent.name}")
+        f = self.scene_filter
+        if f is not None:
+            notes.append(f"openscene: scene filter {f.path}: "
+                         f"{'all' if f.tokens is None else len(f.tokens)} tokens, "
+                         f"{'all' if f.log_names is None else len(f.log_names)} logs")
+            if f.ignored_keys:
+                notes.append(f"openscene: scene filter keys not applied (clip options decide): "
+                             f"{', '.join(f.ignored_keys)}")
+        return notes
+
+    def list_scenes(self) -> list:
+        if not self.blob_dir.is_dir():
+            raise GwdataError(f"no {BLOB_DIR}/{self.split}/ folder (sensor blobs) under the root", self.root)
+        logs = sorted(self.log_dir.glob("*.pkl"))
+        f = self.scene_filter
+        if f is not None and f.log_names is not None:
+            wanted = set(f.log_names)
+            logs = [p for p in logs if p.stem in wanted]
+        return [SceneTask(scene=p.stem, payload={"pickle": str(p), "blobs": str(self.blob_dir),
+                                                 "split": self.split}) for p in logs]
+
+    # ---------------------------------------------------------------- worker side
+
+    @classmethod
+    def load_scene(cls, task: SceneTask, options: dict) -> SceneData:
+        pkl = task.payload["pickle"]
+        blobs = Path(task.payload["blobs"])
+        cameras = parse_cameras(options.get("cameras"))
+        sf = options.get("scene_filter")
+        want = load_scene_filter(sf).tokens if sf else None
+        frames = safe_pickle.load_pickle(pkl)
+        if not isinstance(frames, list) or not all(isinstance(f, dict) for f in frames):
+            raise BadInput("log pickle is not a list of frame dicts (an OpenScene v1.1 log?)", pkl)
+        notes: list = []
+        streams = {c: [] for c in cameras}
+        hw_checked: dict = {}
+        last_ts = None
+        for i, fr in enumerate(frames):
+            where = f"frame {i} (token {fr.get('token', '?')})"
+            try:
+                token, ts = str(fr["token"]), int(fr["timestamp"])
+                if last_ts is not None and ts <= last_ts:
+                    raise ValueError(f"timestamp {ts} does not increase (previous {last_ts})")
+                last_ts = ts
+                T_world_ego = _pose(fr)
+                _check_lidar2ego(fr)
+                lidar = LidarRef(path=str(blobs / _relpath(fr["lidar_path"], "lidar_path")),
+                                 T_ego_sensor=np.eye(4), T_world_ego=None)
+                signals = _signals(fr, notes, where)
+                agents = _agents(fr, T_world_ego, notes, where)
+                cams = fr["cams"]
+                if not isinstance(cams, dict):
+                    raise ValueError("'cams' is not a dict")
+                for c in cameras:
+                    if c not in cams:
+                        raise ValueError(f"'cams' has no {c} (has {', '.join(sorted(map(str, cams)))})")
+                    K, T_ego_cam, dist = _camera_calibration(cams[c], c)
+                    image = str(blobs / _relpath(cams[c]["data_path"], f"{c}.data_path"))
+                    hw = cls._checked_hw(c, image, K, hw_checked)
+                    streams[c].append(FrameRecord(
+                        token=token, timestamp_us=ts, image_path=image, K=K, T_ego_cam=T_ego_cam,
+                        T_world_ego=T_world_ego, image_hw=hw, distortion=dist, lidar=[lidar],
+                        signals=dict(signals), agents=agents))
+            except KeyError as e:
+                raise BadInput(f"{where} has no {e.args[0]!r} key", pkl) from None
+            except (ValueError, TypeError, IndexError) as e:
+                raise BadInput(f"{where}: {e}", pkl) from None
+        if len(notes) > 20:
+            notes = notes[:20] + [f"... and {len(notes) - 20} more notes"]
+        return SceneData(scene=task.scene, streams=streams, split=task.payload.get("split", ""),
+                         time_source="timestamp", notes=notes, want_tokens=want)
+
+    @staticmethod
+    def _checked_hw(camera, image_path, K, checked: dict):
+        """Native (H, W) of a camera, read from the first JPEG header found, and checked against K.
+
+        The pickle stores no image size (sheet §6): it is never assumed to be 1920x1080. Returns None until an
+        image of this camera exists (the assembly then reads sizes itself).
+        """
+        if checked.get(camera) is not None:
+            return checked[camera]
+        if not os.path.exists(image_path):
+            return None
+        hw = jpeg_size(image_path)
+        if hw is None:
+            return None  # undecodable header: the assembly's decode reports the file
+        H, W = hw
+        cx, cy = float(K[0, 2]), float(K[1, 2])
+        if not (0 <= cx < W and 0 <= cy < H):
+            raise BadInput(f"principal point ({cx:.1f}, {cy:.1f}) of {camera} lies outside the {W}x{H} image: "
+                           "the intrinsics do not belong to this image size", image_path)
+        checked[camera] = hw
+        return hw
+
+    @classmethod
+    def read_points(cls, path) -> np.ndarray:
+        """(N, 3) float64 MergedPointCloud points (ego frame) from a binary PCD v0.7 file."""
+        return pcd.read_pcd_xyz(path)
