@@ -119,6 +119,7 @@ class StreamAssembler:
         self.future_unavailable = 0
         self.frames_processed = 0
         self._cache = {}
+        self._pose_valid = {}
         self._undistort = imaging.Undistorter()
         self._plan = None
         self._times = np.array([f.timestamp_us for f in frames], dtype=np.int64)
@@ -218,8 +219,10 @@ class StreamAssembler:
     # ---------------------------------------------------------------- per-clip geometry
 
     def _pose_ok(self, j):
-        T = self.frames[j].T_world_ego
-        return T is not None and geometry.is_finite_pose(T)
+        if j not in self._pose_valid:
+            T = self.frames[j].T_world_ego
+            self._pose_valid[j] = T is not None and geometry.is_finite_pose(T)
+        return self._pose_valid[j]
 
     def _find_at(self, t_us: int) -> Optional[int]:
         k = int(np.searchsorted(self._times, t_us))

@@ -136,12 +136,18 @@ class Source:
 
     @classmethod
     def read_image(cls, path) -> np.ndarray:
-        """RGB uint8 (H, W, 3); alpha dropped. Raises BadInput naming the file when it cannot be decoded."""
+        """RGB uint8 (H, W, 3), contiguous; alpha dropped. Raises BadInput naming the file when it cannot be decoded.
+
+        A JPEG without its end-of-image marker is truncated (OpenCV would decode it silently with grey rows).
+        The result is contiguous, not a reversed view: cv2.resize on a negative-stride view is ~4x slower.
+        """
         data = read_bytes(path)
+        if data[:2] == b"\xff\xd8" and not data.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9"):
+            raise BadInput("JPEG is truncated (no end-of-image marker)", path)
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise BadInput("image is truncated or not a decodable image", path)
-        return img[..., ::-1]
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
     @classmethod
     def read_points(cls, path) -> np.ndarray:

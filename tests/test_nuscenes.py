@@ -1,0 +1,481 @@
+"""nuScenes converter: the synthetic world written as a genuine v1.0 dataset, converted through the runner and
+checked against the world's exact geometry and against nuscenes-devkit's own projection."""
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import gwdata
+from gwdata import geometry
+from gwdata.assembly import ClipOptions
+from gwdata.convert import convert
+from gwdata.errors import BadInput, GwdataError, SkipScene
+from gwdata.sources.nuscenes import NuScenesSource, interpolate_messages
+from gwdata.synth import PinholeCamera, World
+from gwdata.synth.nuscenes_writer import CAMERA_LEAD_US, STEERING_RATIO, SceneSpec, write_nuscenes
+
+pytest.importorskip("nuscenes")
+
+VERSION = "v1.0-mini"
+# scene-0001: 12 samples through a curve entry, CAN present, 1 LiDAR sweep between keyframes;
+# scene-0161: no CAN data (a real no-CAN scene number); scene-0002: shorter than a clip.
+SCENES = [SceneSpec("scene-0001", 8.0, 12, lidar_sweeps=1), SceneSpec("scene-0161", 1.0, 6, can=False),
+          SceneSpec("scene-0003", 15.0, 4), SceneSpec("scene-0004", 18.0, 4), SceneSpec("scene-0002", 30.0, 3)]
+GEOM = ["meta", "depth", "intrinsics", "T_ego_cam", "rel_pose", "T_cur_ego", "trajectory", "ego_status",
+        "ego_status_valid", "agents"]
+OPTS_NATIVE = ClipOptions(n_obs=2, n_fut=2, native_res=True)
+SRC_OPTS = {"split": None, "cameras": "CAM_FRONT", "version": VERSION, "can_bus": None, "lidar_sweeps": 0}
+
+
+@pytest.fixture(scope="module")
+def world():
+    return World(seed=0, duration_s=40.0)
+
+
+@pytest.fixture(scope="module")
+def raw(tmp_path_factory, world):
+    root = tmp_path_factory.mktemp("nuscenes_raw")
+    info = write_nuscenes(root, world, scenes=SCENES, version=VERSION, scale=1.0, images="flat", lidar_sweeps=0,
+                          camera_sweeps=1, workers=2)
+    return root, info
+
+
+@pytest.fixture(scope="module")
+def native(raw, tmp_path_factory):
+    root, _ = raw
+    out = tmp_path_factory.mktemp("nuscenes_native")
+    summary = convert("nuscenes", str(root), out, OPTS_NATIVE, dict(SRC_OPTS), workers=2, progress=False)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def nusc(raw):
+    from nuscenes.nuscenes import NuScenes
+    return NuScenes(VERSION, str(raw[0]), verbose=False)
+
+
+def load_clips(out, scene=None, camera=None, fields=GEOM):
+    """Decoded clips of one scene / camera (only the given fields: no images, no point maps)."""
+    ds = gwdata.open_dataset(out, fields=fields)
+    sc, cam = ds.index.column("scene").to_pylist(), ds.index.column("camera").to_pylist()
+    return [ds[i] for i in range(len(ds)) if scene in (None, sc[i]) and camera in (None, cam[i])]
+
+
+def world_t(info, t_us):
+    return (int(t_us) - info["time_origin_us"]) * 1e-6
+
+
+def out_camera(clip, j):
+    H, W = clip["meta"]["image_hw"]
+    return PinholeCamera("out", clip["intrinsics"][j].astype(np.float64), W, H, clip["T_ego_cam"][j])
+
+
+def unique_frames(clips):
+    """{token: (clip, index)} over the clips' frames."""
+    out = {}
+    for c in clips:
+        for j, tok in enumerate(c["meta"]["frame_tokens"]):
+            out.setdefault(tok, (c, j))
+    return out
+
+
+def depth_errors(world, info, clips):
+    errs, n = [], 0
+    for tok, (c, j) in unique_frames(clips).items():
+        d = c["depth"][j]
+        v, u = np.nonzero(d > 0)
+        n += u.size
+        truth = world.depth_at_pixels(out_camera(c, j), world_t(info, c["meta"]["timestamps_us"][j]),
+                                      np.stack([u, v], 1).astype(np.float64))
+        errs.append(np.abs(d[v, u] - truth))
+    return np.concatenate(errs), n
+
+
+# ------------------------------------------------------------------------------------------------ the fixture
+
+
+def test_devkit_loads_fixture(raw, nusc):
+    root, info = raw
+    assert len(nusc.scene) == len(SCENES) and len(nusc.sample) == sum(s.n_samples for s in SCENES)
+    s = nusc.get("sample", info["scenes"]["scene-0001"]["samples"][3]["token"])
+    assert set(s["data"]) == {"CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT",
+                              "CAM_BACK_RIGHT", "LIDAR_TOP", "RADAR_FRONT"}
+    lidar = nusc.get("sample_data", s["data"]["LIDAR_TOP"])
+    cam = nusc.get("sample_data", s["data"]["CAM_FRONT"])
+    assert lidar["timestamp"] == s["timestamp"] and 20_000 < lidar["timestamp"] - cam["timestamp"] < 60_000
+    assert lidar["prev"] and not nusc.get("sample_data", lidar["prev"])["is_key_frame"]  # a sweep
+    from nuscenes.utils.data_classes import LidarPointCloud, RadarPointCloud
+    assert LidarPointCloud.from_file(os.path.join(root, lidar["filename"])).points.shape[1] > 20000
+    RadarPointCloud.from_file(os.path.join(root, nusc.get("sample_data", s["data"]["RADAR_FRONT"])["filename"]))
+    pc, _ = LidarPointCloud.from_file_multisweep(nusc, s, "LIDAR_TOP", "LIDAR_TOP", nsweeps=2)
+    assert pc.points.shape[1] > 2 * 20000
+    boxes = nusc.get_boxes(s["data"]["LIDAR_TOP"])
+    assert boxes and any(b.name == "movable_object.barrier" for b in boxes)
+    from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+    can = NuScenesCanBus(dataroot=str(root))
+    assert len(can.get_messages("scene-0001", "pose")) > 250
+    with pytest.raises(Exception):
+        can.get_messages("scene-0161", "pose")  # the devkit knows this scene has no CAN data
+
+
+# ------------------------------------------------------------------------------------------------ geometry
+
+
+def test_depth_matches_world_at_native_resolution(native, raw, world):
+    out, summary = native
+    _, info = raw
+    clips = load_clips(out, "scene-0001")
+    assert clips and clips[0]["meta"]["image_hw"][0] > 800  # native pixels (only the principal-point centring crop)
+    err, n = depth_errors(world, info, clips)
+    med, p90 = float(np.median(err)), float(np.percentile(err, 90))
+    print(f"\nnative depth vs world: {n} LiDAR pixels, median {med * 100:.2f} cm, p90 {p90 * 100:.2f} cm, "
+          f"p99 {np.percentile(err, 99):.3f} m")
+    assert n > 12 * 3000
+    assert med < 0.02 and p90 < 0.10
+
+
+def test_time_aware_chain_matters(raw, world):
+    """Projecting with the calibration only (no ego hop between t_lidar and t_cam) is visibly wrong."""
+    root, info = raw
+    task = next(t for t in NuScenesSource(str(root), dict(SRC_OPTS)).list_scenes() if t.scene == "scene-0001")
+    f = NuScenesSource.load_scene(task, dict(SRC_OPTS)).streams["CAM_FRONT"][4]
+    ref = f.lidar[0]
+    pts = NuScenesSource.read_points(ref.path)
+    cam = PinholeCamera("c", f.K, 1600, 900, f.T_ego_cam)
+    t = world_t(info, f.timestamp_us)
+    chains = {"time_aware": geometry.invert_se3(f.T_world_ego @ f.T_ego_cam) @ ref.T_world_ego @ ref.T_ego_sensor,
+              "naive": geometry.invert_se3(f.T_ego_cam) @ ref.T_ego_sensor}
+    p90 = {}
+    for name, T in chains.items():
+        d = geometry.project_to_depth(geometry.transform_points(T, pts), f.K, (900, 1600))
+        v, u = np.nonzero(d > 0)
+        p90[name] = float(np.percentile(np.abs(d[v, u] - world.depth_at_pixels(cam, t, np.stack([u, v], 1))), 90))
+    # (a flat ground shifted along itself looks the same, so the median hides the error: compare the tails)
+    assert p90["time_aware"] < 0.1 and p90["naive"] > 3 * p90["time_aware"], p90
+
+
+def _match_in_order(ours_uv, ours_d, dk_uv, dk_d, tol_px):
+    """Greedy in-order matching of two file-ordered point subsets; returns matched index pairs."""
+    pairs, i = [], 0
+    for j in range(dk_uv.shape[0]):
+        while i < ours_uv.shape[0] and np.abs(ours_uv[i] - dk_uv[j]).max() > tol_px:
+            i += 1
+        if i == ours_uv.shape[0]:
+            break
+        pairs.append((i, j))
+        i += 1
+    return np.array(pairs)
+
+
+def test_devkit_projection_matches_our_chain(raw, nusc):
+    root, info = raw
+    task = next(t for t in NuScenesSource(str(root), dict(SRC_OPTS)).list_scenes() if t.scene == "scene-0001")
+    frames = NuScenesSource.load_scene(task, dict(SRC_OPTS)).streams["CAM_FRONT"]
+    samples = info["scenes"]["scene-0001"]["samples"]
+    worst_px, worst_rel = 0.0, 0.0
+    for k in (0, 5, 11):
+        f, s = frames[k], samples[k]
+        assert f.token == s["data"]["CAM_FRONT"]
+        dk_pts, dk_depth, _ = nusc.explorer.map_pointcloud_to_image(s["data"]["LIDAR_TOP"], s["data"]["CAM_FRONT"])
+        ref = f.lidar[0]
+        T = geometry.invert_se3(f.T_world_ego @ f.T_ego_cam) @ ref.T_world_ego @ ref.T_ego_sensor
+        p = geometry.transform_points(T, NuScenesSource.read_points(ref.path))
+        z = p[:, 2]
+        uv = (p @ f.K.T)[:, :2] / z[:, None]
+        W, H = 1600, 900
+        margin = 0.25  # points this close to the devkit's strict borders may flip either way
+        loose = (z > 1 - 1e-3) & (uv[:, 0] > 1 - margin) & (uv[:, 0] < W - 1 + margin) & \
+                (uv[:, 1] > 1 - margin) & (uv[:, 1] < H - 1 + margin)
+        strict = (z > 1 + 1e-3) & (uv[:, 0] > 1 + margin) & (uv[:, 0] < W - 1 - margin) & \
+                 (uv[:, 1] > 1 + margin) & (uv[:, 1] < H - 1 - margin)
+        assert strict.sum() <= dk_pts.shape[1] <= loose.sum()
+        pairs = _match_in_order(uv[loose], z[loose], dk_pts[:2].T, dk_depth, 0.25)
+        assert len(pairs) == dk_pts.shape[1], "every devkit point has our counterpart within 0.25 px"
+        ou, od = uv[loose][pairs[:, 0]], z[loose][pairs[:, 0]]
+        worst_px = max(worst_px, float(np.abs(ou - dk_pts[:2].T[pairs[:, 1]]).max()))
+        worst_rel = max(worst_rel, float(np.max(np.abs(od - dk_depth[pairs[:, 1]]) / od)))
+        # every point both keep for sure is matched (no point of ours is silently lost)
+        assert np.isin(np.nonzero(strict[loose])[0], pairs[:, 0]).all()
+    print(f"\ndevkit vs float64 chain: max {worst_px:.4f} px, max relative depth {worst_rel:.2e}")
+    assert worst_px < 0.25 and worst_rel < 1e-3
+
+
+def test_poses_and_trajectory_match_world(native, raw, world):
+    out, _ = native
+    _, info = raw
+    clips = load_clips(out, "scene-0001")
+    cam_times = [s["timestamp_us"] - CAMERA_LEAD_US["CAM_FRONT"] for s in info["scenes"]["scene-0001"]["samples"]]
+    with_traj = 0
+    for c in clips:
+        m = c["meta"]
+        t = [world_t(info, x) for x in m["timestamps_us"]]
+        T_we = world.T_world_ego(np.array(t))
+        cur = m["n_obs"] - 1
+        T_cur = geometry.invert_se3(T_we[cur]) @ T_we
+        np.testing.assert_allclose(c["T_cur_ego"][:, :3, 3], T_cur[:, :3, 3], atol=1e-4)
+        np.testing.assert_allclose(c["T_cur_ego"][:, :3, :3], T_cur[:, :3, :3], atol=1e-6)
+        T_wc = T_we @ c["T_ego_cam"]
+        rel = geometry.relative_poses(T_wc)
+        np.testing.assert_allclose(c["rel_pose"][:, :3, 3], rel[:, :3, 3], atol=1e-4)
+        np.testing.assert_allclose(c["rel_pose"][:, :3, :3], rel[:, :3, :3], atol=1e-6)
+        k = cam_times.index(m["timestamps_us"][cur])
+        if k + 8 < len(cam_times):
+            with_traj += 1
+            assert m["available"]["trajectory"]
+            fut = world.T_world_ego(np.array([world_t(info, x) for x in cam_times[k + 1:k + 9]]))
+            truth = geometry.trajectory_from_poses(fut, T_we[cur])
+            np.testing.assert_allclose(c["trajectory"][:, :2], truth[:, :2], atol=1e-4)
+            np.testing.assert_allclose(c["trajectory"][:, 2], truth[:, 2], atol=1e-6)
+        else:
+            assert not m["available"]["trajectory"] and np.isnan(c["trajectory"]).all()
+    assert with_traj >= 2
+
+
+def test_ego_status_from_can(native, raw, world):
+    out, _ = native
+    _, info = raw
+    clips = load_clips(out, "scene-0001", fields=["meta", "trajectory", "ego_status", "ego_status_valid"])
+    n = 0
+    for c in clips:
+        m = c["meta"]
+        st = world.ego_state(world_t(info, m["timestamps_us"][m["n_obs"] - 1]))
+        es = c["ego_status"]
+        assert c["ego_status_valid"][:6].all()
+        np.testing.assert_allclose(es[[0, 1, 2, 3, 5]], [st["vx"], st["vy"], st["ax"], st["ay"], st["yaw_rate"]],
+                                   atol=2e-3)
+        assert abs(es[4] - STEERING_RATIO * st["steering"]) < 2e-3  # steering-wheel angle as nuScenes records it
+        cmd = geometry.driving_command_from_trajectory(c["trajectory"] if m["available"]["trajectory"] else None)
+        np.testing.assert_array_equal(es[6:], cmd)
+        n += 1
+    assert n >= 5
+    assert any(abs(c["ego_status"][5]) > 0.05 for c in clips)  # the scene has a curve: yaw rate is exercised
+
+
+def test_scene_without_can_falls_back_to_pose_differences(native, raw, world):
+    out, _ = native
+    root, info = raw
+    clips = load_clips(out, "scene-0161")
+    assert clips
+    cam_times = np.array([s["timestamp_us"] - CAMERA_LEAD_US["CAM_FRONT"]
+                          for s in info["scenes"]["scene-0161"]["samples"]])
+    poses = world.T_world_ego((cam_times - info["time_origin_us"]) * 1e-6)
+    for c in clips:
+        m = c["meta"]
+        es, valid = c["ego_status"], c["ego_status_valid"]
+        assert np.isnan(es[4]) and not valid[4], "steering must be unknown without CAN"
+        assert valid[[0, 1, 2, 3, 5]].all() and m["available"]["ego_status"]
+        k = int(np.nonzero(cam_times == m["timestamps_us"][m["n_obs"] - 1])[0][0])
+        fd = geometry.ego_motion_from_poses(cam_times * 1e-6, poses, k)
+        np.testing.assert_allclose(es[[0, 1, 2, 3, 5]], [fd[x] for x in ("vx", "vy", "ax", "ay", "yaw_rate")],
+                                   atol=1e-4)
+        st = world.ego_state(world_t(info, m["timestamps_us"][m["n_obs"] - 1]))
+        assert abs(es[0] - st["vx"]) < 0.05
+    done = json.loads((out / ".gwdata" / "done" / "scene-0161.json").read_text())
+    assert any("no CAN pose data" in n for n in done["notes"])
+
+
+def test_agents_match_world(native, raw, world):
+    """Boxes at the current frame and the 8 trajectory slots, in the current ego frame, instance tokens as ids."""
+    out, _ = native
+    _, info = raw
+    inst = info["scenes"]["scene-0001"]["instances"]
+    samples = info["scenes"]["scene-0001"]["samples"]
+    cam_token_index = {s["data"]["CAM_FRONT"]: k for k, s in enumerate(samples)}
+    checked = 0
+    for c in load_clips(out, "scene-0001", fields=["meta", "agents"]):
+        m = c["meta"]
+        a = c["agents"]
+        assert m["available"]["agents"] and len(a["track_ids"]) > 0
+        names = [inst[t] for t in a["track_ids"]]
+        assert not any(n.startswith(("bin", "bollard")) for n in names), "props are not road users"
+        T_cur = world.T_world_ego(world_t(info, m["timestamps_us"][m["n_obs"] - 1]))
+        T_cur_world, yaw_cur = geometry.invert_se3(T_cur), geometry.yaw_of(T_cur)
+        k = cam_token_index[m["current_token"]]
+        for slot in range(9):
+            if k + slot >= len(samples):
+                assert not a["valid"][slot].any()
+                continue
+            # annotations are at the sample (LiDAR) time, not interpolated to the camera's
+            truth = {x.track_id: x for x in world.agents(world_t(info, samples[k + slot]["timestamp_us"]))}
+            for col, name in enumerate(names):
+                if not a["valid"][slot, col]:
+                    continue
+                x, box = truth[name], a["boxes"][slot, col]
+                np.testing.assert_allclose(box[:3], geometry.transform_points(T_cur_world, x.center), atol=1e-3)
+                np.testing.assert_allclose(box[3:6], x.size, atol=1e-5)  # (length, width, height)
+                assert abs(geometry.wrap_angle(box[6] - (x.yaw - yaw_cur))) < 1e-5
+                checked += 1
+    assert checked > 50
+
+
+# ------------------------------------------------------------------------------------------------ CLI, cameras
+
+
+def test_cli_all_cameras_with_sweeps(raw, world, tmp_path):
+    import cli
+
+    root, info = raw
+    out = tmp_path / "all"
+    res = CliRunner().invoke(cli.cli, ["convert", "nuscenes", "--root", str(root), "--out", str(out),
+                                       "--version", VERSION, "--cameras", "all", "--lidar-sweeps", "1",
+                                       "--obs-frames", "2", "--future-frames", "2", "--workers", "2",
+                                       "--no-progress", "--limit-scenes", "1"], obj={})
+    assert res.exit_code == 0, res.output
+    ds = gwdata.open_dataset(out, fields=["meta"])
+    assert set(ds.index.column("camera").to_pylist()) == set(info["cameras"])
+    assert len(ds) == 6 * (12 - 4 + 1)
+    for cam in ("CAM_FRONT", "CAM_BACK"):
+        clips = load_clips(out, camera=cam)[:2]
+        assert clips[0]["meta"]["image_hw"][1] == 518
+        err, n = depth_errors(world, info, clips)
+        assert n > 1000 and np.median(err) < 0.05, (cam, np.median(err))
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["options"]["source"]["lidar_sweeps"] == 1
+
+
+def test_sweeps_are_nearest_with_own_poses(raw):
+    root, _ = raw
+    opts = dict(SRC_OPTS, lidar_sweeps=1)
+    task = next(t for t in NuScenesSource(str(root), opts).list_scenes() if t.scene == "scene-0001")
+    f = NuScenesSource.load_scene(task, opts).streams["CAM_FRONT"][5]
+    assert len(f.lidar) == 2 and "samples/LIDAR_TOP" in f.lidar[0].path
+    assert all("sweeps/LIDAR_TOP" in r.path for r in f.lidar[1:])
+    poses = [r.T_world_ego[:3, 3] for r in f.lidar]
+    assert np.linalg.norm(poses[1] - poses[0]) > 0.5  # each sweep carries its own ego pose
+    stamps = [int(Path(r.path).name.split("__")[-1].split(".")[0]) for r in f.lidar]
+    assert stamps[1] < stamps[0]  # of the sweeps 250 ms before and after, the camera (35 ms early) is nearer the first
+
+
+def test_options_and_splits(raw):
+    root, _ = raw
+    src = NuScenesSource(str(root), {"split": None, "cameras": None})
+    assert src.version == VERSION and src.cameras == ("CAM_FRONT",) and src.can_root == str(root)
+    assert NuScenesSource(str(root), {"cameras": "CAM_BACK,CAM_FRONT"}).cameras == ("CAM_BACK", "CAM_FRONT")
+    with pytest.raises(GwdataError, match="unknown nuScenes camera"):
+        NuScenesSource(str(root), {"cameras": "CAM_TOP"})
+    with pytest.raises(GwdataError, match="belongs to v1.0-trainval"):
+        NuScenesSource(str(root), {"split": "train"})
+    with pytest.raises(GwdataError, match="no table folder"):
+        NuScenesSource(str(root), {"version": "v1.0-trainval"}).list_scenes()
+    assert NuScenesSource(str(root), {"split": "mini_val"}).list_scenes() == []  # none of our names is in it
+    with pytest.raises(GwdataError, match="can_bus folder"):
+        NuScenesSource(str(root), {"can_bus": str(root / VERSION)})
+    assert NuScenesSource(str(root), {"can_bus": str(root / "can_bus")}).can_root == str(root)
+
+
+def test_interpolate_messages_gaps_and_edges():
+    mt = np.array([0, 20_000, 40_000, 1_000_000, 1_020_000])
+    vals = np.array([[0.0], [2.0], [4.0], [100.0], [102.0]])
+    out = interpolate_messages(mt, vals, np.array([10_000, 40_000, 500_000, 1_010_000, 1_040_000, 1_100_000, -5_000]))
+    np.testing.assert_allclose(out[:, 0], [1.0, 4.0, np.nan, 101.0, 102.0, np.nan, 0.0])
+
+
+# ------------------------------------------------------------------------------------------------ bad input
+
+
+def test_readers_reject_truncated_files(raw, tmp_path):
+    root, info = raw
+    s = info["scenes"]["scene-0001"]["samples"][0]
+    rows = json.loads((root / VERSION / "sample_data.json").read_text())
+    by_tok = {r["token"]: r for r in rows}
+    lidar = root / by_tok[s["data"]["LIDAR_TOP"]]["filename"]
+    jpg = root / by_tok[s["data"]["CAM_FRONT"]]["filename"]
+    assert NuScenesSource.read_points(lidar).shape[1] == 3
+    assert NuScenesSource.read_image(jpg).shape == (900, 1600, 3)
+    cut = tmp_path / "cut.pcd.bin"
+    cut.write_bytes(lidar.read_bytes()[:-7])
+    with pytest.raises(BadInput, match="truncated"):
+        NuScenesSource.read_points(cut)
+    cutj = tmp_path / "cut.jpg"
+    cutj.write_bytes(jpg.read_bytes()[:-300])
+    with pytest.raises(BadInput, match="truncated") as e:
+        NuScenesSource.read_image(cutj)
+    assert str(cutj) in str(e.value)
+    with pytest.raises(BadInput, match="missing"):
+        NuScenesSource.read_points(tmp_path / "absent.pcd.bin")
+
+
+def _rewrite(path, fn):
+    rows = json.loads(path.read_text())
+    fn(rows)
+    path.write_text(json.dumps(rows))
+
+
+def test_bad_input_scenes_are_isolated(raw, tmp_path):
+    root, info = raw
+    bad = tmp_path / "bad"
+    shutil.copytree(root, bad)
+    rows = {r["token"]: r for r in json.loads((bad / VERSION / "sample_data.json").read_text())}
+    sc = info["scenes"]
+    # scene-0001: one observed keyframe image missing -> its clips are skipped, the scene's other clips convert
+    missing = bad / rows[sc["scene-0001"]["samples"][2]["data"]["CAM_FRONT"]]["filename"]
+    missing.unlink()
+    # scene-0161: a truncated LiDAR keyframe -> the scene is an error naming the file
+    lid = bad / rows[sc["scene-0161"]["samples"][1]["data"]["LIDAR_TOP"]]["filename"]
+    lid.write_bytes(lid.read_bytes()[:-13])
+    # scene-0003: a sample_data row pointing to a calibrated_sensor that does not exist
+    dangling = sc["scene-0003"]["samples"][1]["data"]["CAM_FRONT"]
+
+    def point_nowhere(rs):
+        next(r for r in rs if r["token"] == dangling)["calibrated_sensor_token"] = "deadbeef" * 4
+    _rewrite(bad / VERSION / "sample_data.json", point_nowhere)
+    # scene-0004: a truncated camera JPEG
+    jpg = bad / rows[sc["scene-0004"]["samples"][0]["data"]["CAM_FRONT"]]["filename"]
+    jpg.write_bytes(jpg.read_bytes()[:-500])
+
+    out = tmp_path / "bad_out"
+    summary = convert("nuscenes", str(bad), out, OPTS_NATIVE, dict(SRC_OPTS), workers=2, progress=False)
+    fails = {x["scene"]: x for x in map(json.loads, (out / "failures.jsonl").read_text().splitlines())}
+    assert set(fails) == {"scene-0161", "scene-0003", "scene-0004", "scene-0002"}
+    assert fails["scene-0161"]["kind"] == "error" and str(lid) in fails["scene-0161"]["error"] \
+        and "truncated" in fails["scene-0161"]["error"]
+    assert fails["scene-0003"]["kind"] == "error" and "calibrated_sensor" in fails["scene-0003"]["error"] \
+        and dangling in fails["scene-0003"]["error"] and "sample_data.json" in fails["scene-0003"]["error"]
+    assert fails["scene-0004"]["kind"] == "error" and str(jpg) in fails["scene-0004"]["error"]
+    assert fails["scene-0002"]["kind"] == "skip" and "a clip needs 4" in fails["scene-0002"]["error"]
+    done = json.loads((out / ".gwdata" / "done" / "scene-0001.json").read_text())
+    assert done["status"] == "done" and done["clips"] == 12 - 4 + 1 - 2  # clips observing frame 2 are skipped
+    assert str(missing) in done["skip_examples"]["observed frame lacks sensor data"]
+    metas = load_clips(out, fields=["meta"])
+    assert len(metas) == done["clips"] and summary.failed == 3
+    flagged = [c for c in metas if not all(c["meta"]["available"]["image"])]
+    assert len(flagged) == 1  # frame 2 as a future frame (clip 0): written, flagged unavailable
+
+
+def test_table_problems_detected_in_parent(raw, tmp_path):
+    """A dangling ego_pose token (the devkit loads it) and an annotation pointing to a missing instance."""
+    root, info = raw
+    bad = tmp_path / "tables"
+    shutil.copytree(root / VERSION, bad / VERSION)
+    shutil.copytree(root / "maps", bad / "maps")
+    sc = info["scenes"]
+    tok = sc["scene-0003"]["samples"][2]["data"]["LIDAR_TOP"]
+
+    def drop_pose(rs):
+        rs[:] = [r for r in rs if r["token"] != tok]
+    _rewrite(bad / VERSION / "ego_pose.json", drop_pose)
+    s4 = sc["scene-0004"]["samples"][1]["token"]
+
+    def orphan(rs):
+        next(r for r in rs if r["sample_token"] == s4)["instance_token"] = "0" * 32
+    _rewrite(bad / VERSION / "sample_annotation.json", orphan)
+    tasks = {t.scene: t for t in NuScenesSource(str(bad), dict(SRC_OPTS)).list_scenes()}
+    assert "ego_pose" in tasks["scene-0003"].payload["error"] and tok in tasks["scene-0003"].payload["error"]
+    assert "instance" in tasks["scene-0004"].payload["error"]
+    assert "error" not in tasks["scene-0001"].payload
+    with pytest.raises(BadInput, match="ego_pose"):
+        NuScenesSource.load_scene(tasks["scene-0003"], dict(SRC_OPTS))
+
+
+def test_scene_without_any_image_on_disk_is_skipped(raw):
+    root, _ = raw
+    task = next(t for t in NuScenesSource(str(root), dict(SRC_OPTS)).list_scenes() if t.scene == "scene-0003")
+    for f in task.payload["streams"]["CAM_FRONT"]:
+        f["image_path"] = f["image_path"] + ".absent"
+    with pytest.raises(SkipScene, match="partial download"):
+        NuScenesSource.load_scene(task, dict(SRC_OPTS))
