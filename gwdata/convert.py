@@ -237,8 +237,8 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
 
     # Pack every finished scene, in scene order, into the final shards.
     failed_scenes = [t.scene for t in tasks if done.get(t.scene) is None]
+    _write_failures(out, work, tasks, done)  # first: it must exist even when packing finds no clip at all
     _pack(out, work, tasks, done, header, part_spec, failed_scenes, max_shard_clips, max_shard_bytes, summary)
-    _write_failures(out, work, tasks, done)
     summary.failed = len(failed_scenes)
     summary.skipped = sum(1 for t in tasks if (done.get(t.scene) or {}).get("status") == "skipped")
     for t in tasks:

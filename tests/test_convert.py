@@ -19,18 +19,13 @@ from gwdata import geometry
 from gwdata.assembly import ClipOptions, select_frames
 from gwdata.convert import convert
 from gwdata.manifest import merge_manifests
-from gwdata.synth import World, nuscenes_cameras
-from tests import toy_source
+from gwdata.synth import nuscenes_cameras
+from tests import toy_source  # noqa: F401  (registers the toy source)
 from tests.toy_source import write_toy_scene
 
 REPO = Path(__file__).resolve().parents[1]
 OPTS = ClipOptions(width=112)
 N_FRAMES = 12  # 6 s at 2 Hz -> 12 - 8 + 1 = 5 clips per scene
-
-
-@pytest.fixture(scope="module")
-def world():
-    return World(seed=0, duration_s=40.0)
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ from gwdata.assembly import ClipOptions
 from gwdata.convert import convert
 from gwdata.errors import BadInput, GwdataError, SkipScene
 from gwdata.sources.nuscenes import NuScenesSource, interpolate_messages
-from gwdata.synth import PinholeCamera, World
+from gwdata.synth import PinholeCamera
 from gwdata.synth.nuscenes_writer import CAMERA_LEAD_US, STEERING_RATIO, SceneSpec, write_nuscenes
 
 pytest.importorskip("nuscenes")
@@ -30,11 +30,6 @@ GEOM = ["meta", "depth", "intrinsics", "T_ego_cam", "rel_pose", "T_cur_ego", "tr
         "ego_status_valid", "agents"]
 OPTS_NATIVE = ClipOptions(n_obs=2, n_fut=2, native_res=True)
 SRC_OPTS = {"split": None, "cameras": "CAM_FRONT", "version": VERSION, "can_bus": None, "lidar_sweeps": 0}
-
-
-@pytest.fixture(scope="module")
-def world():
-    return World(seed=0, duration_s=40.0)
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from gwdata.errors import BadInput, GwdataError
 from gwdata.sources import openscene as osrc
 from gwdata.sources import pcd, safe_pickle
 from gwdata.sources.base import SceneTask
-from gwdata.synth import PinholeCamera, World
+from gwdata.synth import PinholeCamera
 from gwdata.synth.openscene_writer import (T0_US, LogSpec, pcd_bytes, write_openscene,
                                            write_scene_filter)
 
@@ -35,11 +35,6 @@ BAD = {"trunc": "bad_truncated_pickle", "nocams": "bad_frame_without_cams", "mis
 
 def _opts(**kw):
     return {"split": None, "cameras": None, "scene_filter": None, **kw}
-
-
-@pytest.fixture(scope="module")
-def world():
-    return World(seed=0, duration_s=40.0)
 
 
 @pytest.fixture(scope="module")

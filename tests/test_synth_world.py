@@ -14,11 +14,6 @@ from gwdata.synth import (World, nuscenes_cameras, nuscenes_lidar_extrinsics, op
 from gwdata.synth import raycast
 
 
-@pytest.fixture(scope="module")
-def world():
-    return World(seed=0, duration_s=40.0)
-
-
 def _lidar_in_camera(world, cam, t, pts):
     """LiDAR points (LiDAR frame) -> camera frame; keep those in front that project inside the image."""
     T_cam_lidar = invert_se3(world.T_world_ego(t) @ cam.T_ego_cam) @ world.T_world_ego(t) @ nuscenes_lidar_extrinsics()

@@ -188,5 +188,3 @@ def fill_motion_from_poses(frames: list) -> None:
             if not np.isfinite(s.get(name, NAN)):
                 s[name] = m[name]
 
-
-_read_file = read_bytes  # TEMP alias while the DGP reader moves to read_bytes

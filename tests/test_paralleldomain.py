@@ -1,0 +1,321 @@
+"""`gwdata convert paralleldomain` on the synthetic world written as a PD-4D style DGP scene dataset.
+
+Truth: the World's exact geometry (depth re-rendered at the output camera, ego poses at PD's box-bottom origin),
+plus the DGP quirks (q/-q, omitted zero fields, string ints, v0 ids), both timing paths, the 10 Hz -> 0.5 s frame
+choice, the far-depth cap, camera choice and the bad-input cases.
+"""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import gwdata
+from cli import cli
+from gwdata import clip as clipfmt
+from gwdata import geometry
+from gwdata.assembly import ClipOptions
+from gwdata.convert import convert
+from gwdata.sources import dgp
+from gwdata.synth.dgp_writer import (SKY_DEPTH, T_world_egobox, box_origin_motion, camera_from_clip,
+                                     write_paralleldomain)
+
+SCALE = 0.25           # 640x480 -> 160x120
+FIRST_STEM_S = 0.05    # PD-4D stems 005, 015, ...
+ROT_TOL, TRANS_TOL = 1e-6, 1e-4
+DEPTH_TOL = clipfmt.DEPTH_TOLERANCE_M + 1e-4  # 16-bit storage + float32 rounding of the raw npz
+A, B, C = "scene_000000", "scene_000001", "scene_000002"
+MISSING_DEPTH, NO_CAMERA, CORRUPT = "scene_000003", "scene_000004", "scene_000005"
+LOST_STEMS = ("000000000000000155", "000000000000000455")  # observed in clips 0-3 / future in clips 2-4
+
+
+@pytest.fixture(scope="module")
+def raw(tmp_path_factory, world):
+    root = str(tmp_path_factory.mktemp("pd_raw"))
+    info = write_paralleldomain(root, world, scale=SCALE, scenes=[
+        # 56 frames at 10 Hz: a 12-frame segment at 0.5 s (5 clips), the first with a full 4 s trajectory
+        {"name": A, "t0": 2.0, "n_frames": 56, "timing": "timestamp", "lidar": True},
+        {"name": B, "t0": 13.0, "n_frames": 36, "timing": "stem", "cameras": ("yaw-0", "yaw-60")},
+        # no camera named yaw-0: the forward camera is found from the extrinsics; PD-4D extrinsic key variant
+        {"name": C, "t0": 20.0, "n_frames": 36, "cameras": ("yaw-60", "yaw-0"), "camera_names": {"yaw-0": "front"},
+         "extrinsic_style": "pd4d", "split": "1"},
+    ])
+    info = {s["name"]: s for s in info}
+    # bad inputs: copies of A, each broken in one way
+    for name in (MISSING_DEPTH, NO_CAMERA, CORRUPT):
+        shutil.copytree(os.path.join(root, A), os.path.join(root, name))
+    for stem in LOST_STEMS:
+        os.remove(os.path.join(root, MISSING_DEPTH, "depth", "yaw-0", f"{stem}.npz"))
+    cal_path = os.path.join(root, NO_CAMERA, "calibration", os.path.basename(info[A]["calibration"]))
+    cal = json.load(open(cal_path))
+    k = cal["names"].index("yaw-0")
+    for key in ("names", "intrinsics", "extrinsics"):
+        del cal[key][k]
+    json.dump(cal, open(cal_path, "w"))
+    corrupt = os.path.join(root, CORRUPT, "depth", "yaw-0", "000000000000000005.npz")
+    data = open(corrupt, "rb").read()
+    open(corrupt, "wb").write(data[: len(data) // 2])
+    ds_path = os.path.join(root, "scene_dataset.json")
+    ds = json.load(open(ds_path))
+    for name in (MISSING_DEPTH, NO_CAMERA, CORRUPT):
+        ds["scene_splits"]["0"]["filenames"].append(
+            f"{name}/{os.path.basename(info[A]['scene_json'])}")
+    ds["scene_splits"]["0"]["filenames"].append("scene_000009/scene_0000000000000000000000000000000000000000.json")
+    json.dump(ds, open(ds_path, "w"))
+    return root, info
+
+
+@pytest.fixture(scope="module")
+def converted(raw, tmp_path_factory):
+    """Every scene at native resolution (centring crop only), default clip options, 2 workers."""
+    root, _ = raw
+    out = tmp_path_factory.mktemp("pd_out")
+    summary = convert("paralleldomain", root, out, ClipOptions(native_res=True), {"split": None, "cameras": None},
+                      workers=2, progress=False, echo=lambda *_: None)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def resized(raw, tmp_path_factory):
+    """Scenes A and B through the CLI: default output width, --cameras all, --max-depth 30."""
+    root, _ = raw
+    out = str(tmp_path_factory.mktemp("pd_resized"))
+    res = CliRunner().invoke(cli, ["convert", "paralleldomain", "--root", root, "--out", out, "--cameras", "all",
+                                   "--max-depth", "30", "--limit-scenes", "2", "--workers", "1", "--no-progress"],
+                             obj={})
+    assert res.exit_code == 0, res.output
+    return out, res.output
+
+
+def _clips(out):
+    ds = gwdata.open_dataset(out)
+    return [ds[i] for i in range(len(ds))]
+
+
+def _by_scene(out):
+    d = {}
+    for c in _clips(out):
+        d.setdefault(c["meta"]["scene"], []).append(c)
+    return d
+
+
+def _t_world(info, stems):
+    """World time of frames given their stems (stem = first_stem + k / rate, world t = t0 + k / rate)."""
+    return np.array([info["t_world"][info["stems"].index(s)] for s in stems])
+
+
+def _rot_angle(R):
+    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+
+def _assert_pose_close(T_out, T_true):
+    for a, b in zip(np.asarray(T_out).reshape(-1, 4, 4), np.asarray(T_true).reshape(-1, 4, 4)):
+        assert _rot_angle(a[:3, :3].T @ b[:3, :3]) < ROT_TOL
+        assert np.abs(a[:3, 3] - b[:3, 3]).max() < TRANS_TOL
+
+
+# ------------------------------------------------------------------------------------------------- the runner
+
+
+def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converted):
+    root, info = raw
+    out, summary = converted
+    assert summary.scenes == 7
+    by_scene = _by_scene(out)
+    assert sorted(by_scene) == [A, B, C, MISSING_DEPTH]
+    assert len(by_scene[A]) == 5 and len(by_scene[B]) == 1 and len(by_scene[C]) == 1
+    fails = {f["scene"]: f for f in map(json.loads, open(os.path.join(out, "failures.jsonl")))}
+    assert set(fails) == {NO_CAMERA, CORRUPT, "scene_000009"}
+    cal = os.path.join(root, NO_CAMERA, "calibration", os.path.basename(info[A]["calibration"]))
+    assert fails[NO_CAMERA]["error"].startswith(cal) and "no entry for camera yaw-0" in fails[NO_CAMERA]["error"]
+    npz = os.path.join(root, CORRUPT, "depth", "yaw-0", "000000000000000005.npz")
+    assert fails[CORRUPT]["error"].startswith(npz) and "corrupt" in fails[CORRUPT]["error"]
+    assert "scene_000009" in fails["scene_000009"]["error"] and "missing" in fails["scene_000009"]["error"]
+    assert all(len(f["error"].splitlines()) == 1 for f in fails.values())
+    # missing depth: frames flagged, observed ones skip their clips with the file named, the scene still converts
+    rec = json.load(open(os.path.join(out, ".gwdata", "done", f"{MISSING_DEPTH}.json")))
+    assert rec["clip_skips"] == {"observed frame lacks sensor data": 4}
+    lost = os.path.join(root, MISSING_DEPTH, "depth", "yaw-0", f"{LOST_STEMS[0]}.npz")
+    assert lost in rec["skip_examples"]["observed frame lacks sensor data"]
+    assert any("2 of 56 frames have no depth file" in n for n in rec["notes"])
+    (clip,) = by_scene[MISSING_DEPTH]
+    avail = clip["meta"]["available"]["depth"]
+    assert avail == [True] * 5 + [False] + [True] * 2  # stem 455 is future frame 5 of the last clip
+    assert clip["meta"]["frame_tokens"][5] == LOST_STEMS[1]
+
+
+def test_10hz_scene_gives_half_second_steps_from_timestamps_and_from_stems(raw, converted):
+    _, info = raw
+    by_scene = _by_scene(converted[0])
+    for name, source in ((A, "timestamp"), (B, "stem")):
+        s = info[name]
+        assert s["time_source"] == source
+        for k, c in enumerate(by_scene[name]):
+            m = c["meta"]
+            assert m["time_source"] == source
+            assert m["frame_tokens"] == s["stems"][5 * k:5 * k + 40:5]  # every fifth 10 Hz frame
+            assert m["timestamps_us"] == s["timestamps_us"][5 * k:5 * k + 40:5]
+            assert np.all(np.diff(m["timestamps_us"]) == 500_000)
+    assert by_scene[A][0]["meta"]["timestamps_us"][0] == 1675829175834000  # RFC 3339 -> Unix us
+    assert by_scene[B][0]["meta"]["timestamps_us"][0] == 50_000           # stem 005 = 0.05 s
+    assert by_scene[C][0]["meta"]["split"] == "val"
+
+
+# ------------------------------------------------------------------------------------------------- geometry
+
+
+def test_depth_and_points_equal_the_world_at_native_resolution(raw, converted, world):
+    _, info = raw
+    by_scene = _by_scene(converted[0])
+    for name in (A, B, C):
+        c = by_scene[name][0]
+        t = _t_world(info[name], c["meta"]["frame_tokens"])
+        for i in (0, 3, 7):
+            cam = camera_from_clip(c, i, world)
+            _, truth = world.render(cam, float(t[i]))
+            d = c["depth"][i]
+            valid = d > 0
+            expect = np.isfinite(truth) & (truth <= 150.0)
+            assert np.array_equal(valid, expect)
+            assert np.abs(d[valid] - truth[valid]).max() <= DEPTH_TOL
+            assert valid.mean() > 0.5 and (~np.isfinite(truth)).any()  # sky (written as 1e4 m) is zeroed
+            p = c["points"][i]
+            H, W = d.shape
+            v, u = np.mgrid[0:H, 0:W]
+            K = cam.K
+            ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+            assert np.abs(p[valid] - ray[valid] * truth[valid][:, None]).max() < 0.02
+            assert np.all(p[~valid] == 0)
+    assert SKY_DEPTH > 150
+
+
+def test_poses_rel_pose_trajectory_equal_the_truth_at_the_box_origin(raw, converted, world):
+    _, info = raw
+    by_scene = _by_scene(converted[0])
+    n_traj = 0
+    for name in (A, B, C):
+        for c in by_scene[name]:
+            m = c["meta"]
+            assert m["ego_origin"] == "box_bottom_centre" and m["depth_kind"] == "dense"
+            t = _t_world(info[name], m["frame_tokens"])
+            T = T_world_egobox(world, t)
+            _assert_pose_close(c["T_cur_ego"], geometry.invert_se3(T[3]) @ T)
+            T_box_cam = info[name]["T_ego_cam_box"][m["camera"]]
+            assert np.abs(c["T_ego_cam"] - T_box_cam).max() < 1e-9
+            _assert_pose_close(c["rel_pose"], geometry.relative_poses(T @ T_box_cam))
+            assert np.isfinite(c["pose_enc"]).all() and all(m["available"]["pose"])
+            t_fut = t[3] + 0.5 * np.arange(1, 9)
+            if t_fut[-1] <= info[name]["t_world"][-1] + 1e-9:
+                n_traj += 1
+                truth = geometry.trajectory_from_poses(T_world_egobox(world, t_fut), T[3])
+                assert m["available"]["trajectory"]
+                assert np.abs(c["trajectory"][:, :2] - truth[:, :2]).max() < TRANS_TOL
+                assert np.abs(c["trajectory"][:, 2] - truth[:, 2]).max() < 1e-5  # float32 storage
+                assert np.array_equal(c["ego_status"][6:], geometry.driving_command_from_trajectory(truth))
+            else:  # PD-4D's 4.9 s scenes cannot hold 8 poses at 0.5 s after the 4th observed frame
+                assert not m["available"]["trajectory"] and np.isnan(c["trajectory"]).all()
+                assert c["ego_status"][9] == 1  # command unknown
+    assert n_traj == 1
+
+
+def test_ego_motion_by_finite_differences_matches_the_truth(raw, converted, world):
+    _, info = raw
+    by_scene = _by_scene(converted[0])
+    for name in (A, B):
+        s = info[name]
+        times = np.array(s["timestamps_us"]) * 1e-6
+        poses = T_world_egobox(world, s["t_world"])
+        for c in by_scene[name]:
+            k = s["stems"].index(c["meta"]["current_token"])
+            st = c["ego_status"]
+            fd = geometry.ego_motion_from_poses(times, poses, k)  # the same stencil on exact poses
+            for j, key in enumerate(("vx", "vy", "ax", "ay")):
+                assert abs(st[j] - fd[key]) < 1e-4
+            assert abs(st[5] - fd["yaw_rate"]) < 1e-5
+            exact = box_origin_motion(world, float(s["t_world"][k]))
+            assert abs(st[0] - exact["vx"]) < 0.01 and abs(st[1] - exact["vy"]) < 0.01
+            assert abs(st[2] - exact["ax"]) < 0.05 and abs(st[3] - exact["ay"]) < 0.05
+            assert abs(st[5] - exact["yaw_rate"]) < 0.002
+            assert np.isnan(st[4]) and not c["ego_status_valid"][4]  # steering unknown
+            assert c["ego_status_valid"][[0, 1, 2, 3, 5]].all() and c["meta"]["available"]["ego_status"]
+    # scene B turns: the box origin's lateral velocity w * r is visible, so the origin matters
+    cB = by_scene[B][0]
+    assert abs(cB["ego_status"][1]) > 0.05
+
+
+def test_far_cap_and_resampling_without_edge_blending(raw, resized, world):
+    _, info = raw
+    out, output = resized
+    assert "paralleldomain: scenes from scene_dataset.json" in output
+    by_scene = _by_scene(out)
+    assert sorted(by_scene) == [A, B]
+    assert sorted({c["meta"]["camera"] for c in by_scene[B]}) == ["yaw-0", "yaw-60"]  # --cameras all
+    c = by_scene[A][0]
+    assert c["meta"]["image_hw"][1] == 518
+    t = _t_world(info[A], c["meta"]["frame_tokens"])
+    for i in (0, 4):
+        cam = camera_from_clip(c, i, world)
+        _, truth = world.render(cam, float(t[i]))
+        d = c["depth"][i]
+        assert d.max() <= 30.0 + DEPTH_TOL
+        far = ~np.isfinite(truth) | (truth > 31.0)
+        assert (d[far] == 0).mean() > 0.995  # beyond the cap (and sky) -> 0, save a few edge pixels
+        # away from depth edges the resampled depth equals the truth at the output camera
+        lo = np.minimum.reduce([np.roll(truth, s, a) for a in (0, 1) for s in (-2, 2)] + [truth])
+        hi = np.maximum.reduce([np.roll(truth, s, a) for a in (0, 1) for s in (-2, 2)] + [truth])
+        smooth = np.isfinite(hi) & (hi < 29.0) & (hi <= lo * 1.02)
+        smooth[:3], smooth[-3:], smooth[:, :3], smooth[:, -3:] = False, False, False, False
+        assert smooth.sum() > 1000
+        rel = np.abs(d[smooth] - truth[smooth]) / truth[smooth]
+        assert np.median(rel) < 2e-3 and rel.max() < 0.02
+        # no blended values across edges: every valid pixel is near some true depth in its neighbourhood
+        near_edge = (d > 0) & ~smooth & np.isfinite(hi)
+        ok = (d[near_edge] >= lo[near_edge] * 0.98 - DEPTH_TOL)
+        assert ok.mean() > 0.99
+
+
+def test_default_camera_is_the_forward_one_when_there_is_no_yaw_0(raw, converted):
+    by_scene = _by_scene(converted[0])
+    assert [c["meta"]["camera"] for c in by_scene[C]] == ["front"]
+    assert {c["meta"]["camera"] for c in by_scene[A]} == {"yaw-0"}  # lidar and yaw-60 are not default streams
+    rec = json.load(open(os.path.join(converted[0], ".gwdata", "done", f"{C}.json")))
+    assert any("default camera front" in n for n in rec["notes"])
+
+
+# ------------------------------------------------------------------------------------------------- the reader
+
+
+def test_dgp_reader_handles_proto3_json_quirks(raw):
+    root, info = raw
+    scene = dgp.read_scene(info[A]["scene_json"])
+    assert [s.index for s in scene.samples[:3]] == [0, 1, 2]  # index "0" omitted, the others strings
+    d0, d1 = scene.samples[0].images["yaw-0"], scene.samples[1].images["yaw-0"]
+    assert d0.annotations[dgp.DEPTH] == "depth/yaw-0/000000000000000005.npz"
+    assert "back_motion_vectors_2d" in d0.annotations and "key_line_2d" not in d0.annotations  # v0 id 11
+    raw_json = json.load(open(info[A]["scene_json"]))
+    q1 = [d for d in raw_json["data"] if d["key"] == d1.key][0]["datum"]["image"]["pose"]["rotation"]
+    assert q1["qw"] < 0  # the odd frames are written as -q ...
+    assert geometry.is_finite_pose(d1.T_world_sensor)  # ... and read as the same rotation
+    assert "velodyne" not in scene.samples[0].images  # point-cloud datums are not images
+    cal = dgp.read_calibration(info[A]["calibration"])
+    assert cal["velodyne"].is_lidar and not cal["yaw-0"].is_lidar and cal["yaw-0"].distortion is None
+    assert np.abs(cal["yaw-0"].T_ego_sensor - info[A]["T_ego_cam_box"]["yaw-0"]).max() < 1e-12
+    cal_c = dgp.read_calibration(info[C]["calibration"])  # orientation{w,x,y,z} / position{x,y,z}
+    assert np.abs(cal_c["front"].T_ego_sensor - info[C]["T_ego_cam_box"]["front"]).max() < 1e-12
+    assert dgp.forward_camera(cal_c, ["yaw-60", "front", "velodyne"]) == "front"
+    assert dgp.annotation_kind("13", "surface_normals_2d/cam/x.png") == "surface_normals_2d"
+    assert dgp.annotation_kind("6", "weird/cam/x.npz") == dgp.DEPTH
+    assert dgp.annotation_kind("12", "weird/cam/x.png") == "unknown:12"  # v0/v1 disagree above 9
+    assert dgp.parse_rfc3339_us("2022-11-10T01:00:27.752Z") == 1668042027752000
+    assert dgp.parse_rfc3339_us("2022-11-10T02:00:27.752+01:00") == 1668042027752000
+    assert dgp.stem_time_us("000000000000000005") == 50_000
+    assert dgp.pose_matrix({"rotation": {"qw": -1.0}}, "x")[:3, :3].tolist() == np.eye(3).tolist()
+    with pytest.raises(gwdata.errors.BadInput):
+        dgp.pose_matrix({"rotation": {"qw": 0.0, "qx": "0"}}, "x")
+    depth = dgp.read_depth_npz(os.path.join(info[A]["dir"], d0.annotations[dgp.DEPTH]))
+    assert depth.dtype == np.float32 and depth.shape == (120, 160) and depth.max() == np.float32(SKY_DEPTH)
+    rgb = gwdata.sources.paralleldomain.ParallelDomainSource.read_image(os.path.join(info[A]["dir"], d0.filename))
+    assert rgb.shape == (120, 160, 3) and rgb.dtype == np.uint8
