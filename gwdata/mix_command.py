@@ -33,12 +33,10 @@ def mix(manifests, ratio, out, seed, epoch_clips, epoch_source, split):
     from . import mix as mixlib
 
     if epoch_clips is not None and epoch_source is not None:
-        raise click.ClickException("give --epoch-clips or --epoch-source, not both")
-    try:
-        m = mixlib.write_mix(list(manifests), ratio, out, seed=seed, epoch_clips=epoch_clips,
-                             epoch_source=epoch_source, split=split)
-    except GwdataError as e:
-        raise click.ClickException(str(e)) from None
+        raise GwdataError("give --epoch-clips or --epoch-source, not both")
+    # GwdataError (MixError) reaches the cli group, which prints it as one line with exit code 2
+    m = mixlib.write_mix(list(manifests), ratio, out, seed=seed, epoch_clips=epoch_clips,
+                         epoch_source=epoch_source, split=split)
     click.echo(f"wrote {Path(out)} ({len(m.names)} sources, split {m.doc.get('split')})")
     for line in m.plan_lines():
         click.echo(line)

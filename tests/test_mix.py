@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from fractions import Fraction
 from pathlib import Path
 
@@ -19,7 +18,7 @@ from click.testing import CliRunner
 
 from gwdata import mix as M
 from gwdata.manifest import DatasetWriter
-from gwdata.mix_command import mix as mix_cmd
+from cli import cli
 from gwdata.shards import file_sha256
 from tests.clipfactory import make_clip, write_toy_dataset
 
@@ -178,14 +177,14 @@ def test_schedule_ranges_and_seeds_agree(tmp_path):
         M.schedule(path, 0, 10, 400_001)
 
 
-def test_schedule_speed_1e7(tmp_path):
+def test_schedule_of_1e7_samples_is_vectorised(tmp_path):
+    """10^7 positions in one call (its speed is measured in bench/bench_loader.py, not here)."""
     path = _fake_mix(tmp_path, [10, 10, 1, 1], [120_000, 1_000_003, 100, 3], 10**7)
-    M.schedule(path, 1, 0, 10)
-    t = time.perf_counter()
     src, clip = M.schedule(path, 1, 0, 10**7)
-    dt = time.perf_counter() - t
-    assert len(clip) == 10**7
-    assert dt < 4.0, f"schedule of 10^7 samples took {dt:.2f} s (vectorised it takes well under 1 s)"
+    assert len(clip) == 10**7 and len(src) == 10**7
+    counts = np.bincount(src, minlength=4)
+    assert np.all(np.abs(counts - 10**7 * np.array([10, 10, 1, 1]) / 22) < 1)
+    assert clip[src == 3].max() < 3 and clip[src == 1].max() < 1_000_003
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -193,7 +192,7 @@ def test_schedule_speed_1e7(tmp_path):
 
 
 def _run(args):
-    res = CliRunner().invoke(mix_cmd, [str(a) for a in args])
+    res = CliRunner().invoke(cli, ["mix", *(str(a) for a in args)])
     return res.exit_code, res.output
 
 
@@ -234,17 +233,17 @@ def test_command_epoch_options(data, tmp_path):
     code, text = _run([*srcs, "--ratio", "10:10:1:1", "--out", out, "--epoch-clips", 1000])
     assert code == 0 and M.load_mix(out).epoch_clips == 1000
     code, text = _run([*srcs, "--ratio", "10:10:1:1", "--out", out, "--epoch-clips", 10, "--epoch-source", "x"])
-    assert code == 1 and "not both" in text
+    assert code == 2 and "not both" in text
     code, text = _run([*srcs, "--ratio", "10:10:1:1", "--out", out, "--epoch-source", "waymo"])
-    assert code == 1 and "waymo" in text and "openscene" in text
+    assert code == 2 and "waymo" in text and "openscene" in text
     code, text = _run([*srcs, "--ratio", "1.5:1.5:0.25:0.25", "--out", out])
     assert code == 0 and M.load_mix(out).ratio == [6, 6, 1, 1]
 
 
 def _one_line_error(code, text, *needles):
-    assert code == 1, text
+    assert code == 2, text
     lines = [ln for ln in text.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("Error: "), text
+    assert len(lines) == 1 and lines[0].startswith("error: "), text
     for n in needles:
         assert n in lines[0], (n, lines[0])
 
@@ -285,8 +284,11 @@ def test_split_selection(tmp_path):
     assert code == 0, text
     assert [s["manifest"] for s in json.loads(out.read_text())["sources"]] == \
         ["a/val/manifest.json", "b/val/manifest.json"]
-    _one_line_error(*_run([tmp_path / "a" / "train", tmp_path / "b" / "val", "--ratio", "1:1", "--out", out]),
-                    "different splits", "--split")
+    # datasets name splits differently: without --split a difference is a note in the plan, not an error
+    code, text = _run([tmp_path / "a" / "train", tmp_path / "b" / "val", "--ratio", "1:1", "--out", out])
+    assert code == 0 and "splits differ between sources (a train, b val)" in text and "split mixed" in text
+    _one_line_error(*_run([tmp_path / "a" / "train", tmp_path / "b" / "val", "--ratio", "1:1", "--split", "val",
+                           "--out", out]), "not split 'val'")
 
 
 def test_changed_source_is_refused(tmp_path):

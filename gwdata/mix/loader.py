@@ -1,0 +1,219 @@
+"""The training loader: :class:`MixDataset` (a torch IterableDataset of per-rank batches, made on first use so that
+importing this module does not import torch) and :class:`MixLoader` (a DataLoader keeping the resumption state)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .collation import collate
+from .errors import MixError
+from .manifest import load_mix
+
+STATE_SCHEMA = "gwdata.mixstate/1"
+
+
+def _dist_rank_world():
+    try:
+        import torch.distributed as dist
+
+        if dist.is_available() and dist.is_initialized():
+            return dist.get_rank(), dist.get_world_size()
+    except ImportError:  # pragma: no cover
+        pass
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+class _MixDatasetBase:
+    """The mix as a torch IterableDataset of per-rank collated batches.
+
+    Use ``ds.dataloader(num_workers=k)`` (or ``DataLoader(ds, batch_size=None, num_workers=k)``, but then the
+    consumed counter is not advanced). Every rank gets ``(N - consumed) // (world_size * batch_size)`` batches.
+
+    Args:
+        mix_path: a mix manifest written by ``gwdata mix``.
+        epoch: the epoch to iterate (``set_epoch`` changes it).
+        rank, world_size: default from torch.distributed when initialised, else RANK / WORLD_SIZE, else 0 / 1.
+        fields, frames: what to decode, as in :func:`gwdata.open_dataset` (e.g. ``fields=["meta", "depth",
+            "rel_pose"], frames={"depth": "obs"}``).
+        batch_size: clips per rank and batch.
+        collate_fn: applied to each batch's list of clip dicts (default :func:`collate`; None: yield the list).
+    Each clip's ``meta`` gains ``mix_source`` (source name), ``mix_epoch`` and ``mix_position`` (its global
+    position in the epoch); ``meta["key"]`` and ``meta["source"]`` name the clip.
+    """
+
+    def __init__(self, mix_path, epoch: int = 0, rank=None, world_size=None, fields=None, frames=None,
+                 batch_size: int = 32, collate_fn=collate, verify: bool = True):
+        from ..dataset import open_dataset
+
+        super().__init__()
+        self.mix = load_mix(mix_path)
+        paths = self.mix.verify_sources() if verify else self.mix.source_paths()
+        drank, dworld = _dist_rank_world()
+        self.rank = drank if rank is None else int(rank)
+        self.world_size = dworld if world_size is None else int(world_size)
+        if self.world_size < 1 or not 0 <= self.rank < self.world_size:
+            raise ValueError(f"rank {self.rank} outside world size {self.world_size}")
+        self.batch_size = int(batch_size)
+        if self.batch_size < 1:
+            raise ValueError("batch_size must be positive")
+        self.global_batch = self.world_size * self.batch_size
+        if self.mix.epoch_clips < self.global_batch:
+            raise ValueError(f"the epoch ({self.mix.epoch_clips} clips) is shorter than one global batch "
+                             f"({self.world_size} x {self.batch_size})")
+        self.fields, self.frames = fields, frames
+        self.collate_fn = collate_fn
+        self.datasets = [open_dataset(p, fields=fields, frames=frames) for p in paths]
+        for ds, src, n in zip(self.datasets, self.mix.sources, self.mix.clips):
+            if len(ds) != n:
+                raise MixError(f"source {src['name']!r} has {len(ds)} clips, the mix says {n}", self.mix.path)
+        self.epoch = int(epoch)
+        self.consumed_samples = 0
+
+    # -- sizes and state ---------------------------------------------------------------------------------
+    @property
+    def batches_per_epoch(self) -> int:
+        return self.mix.global_batches(self.global_batch)
+
+    def __len__(self) -> int:
+        """Batches left in the current epoch on this rank."""
+        return self.mix.global_batches(self.global_batch, self.consumed_samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch; switching to a different epoch restarts it at position 0 (same epoch: no-op)."""
+        if int(epoch) != self.epoch:
+            self.epoch = int(epoch)
+            self.consumed_samples = 0
+
+    def state_dict(self) -> dict:
+        return {"schema_version": STATE_SCHEMA, "mix_sha256": self.mix.sha256, "epoch": self.epoch,
+                "consumed_samples": self.consumed_samples, "world_size": self.world_size,
+                "batch_size": self.batch_size}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Resume where ``state`` stopped. Refuses a state of a different mix manifest.
+
+        World size / batch size may differ from the saved run: the rest of the epoch is then cut into the new
+        global batches starting at ``consumed_samples``.
+        """
+        if state.get("schema_version") != STATE_SCHEMA:
+            raise ValueError(f"not a {STATE_SCHEMA} state")
+        if state.get("mix_sha256") != self.mix.sha256:
+            raise ValueError(f"this state belongs to another mix manifest (sha256 {str(state.get('mix_sha256'))[:12]}"
+                             f"... vs {self.mix.sha256[:12]}...)")
+        consumed = int(state["consumed_samples"])
+        if not 0 <= consumed <= self.mix.epoch_clips:
+            raise ValueError(f"consumed_samples {consumed} outside the epoch (0..{self.mix.epoch_clips})")
+        self.epoch = int(state["epoch"])
+        self.consumed_samples = consumed
+
+    # -- reading -------------------------------------------------------------------------------------------
+    def local_positions(self, b: int, consumed=None) -> np.ndarray:
+        """Epoch positions of this rank's ``b``-th batch counted from ``consumed`` (default: the current)."""
+        start = (self.consumed_samples if consumed is None else int(consumed)) + int(b) * self.global_batch \
+            + self.rank * self.batch_size
+        return np.arange(start, start + self.batch_size, dtype=np.int64)
+
+    def _read(self, epoch: int, positions: np.ndarray) -> list:
+        src, idx = self.mix.schedule(epoch, int(positions[0]), int(positions[-1]) + 1)
+        out = []
+        for pos, s, i in zip(positions.tolist(), src.tolist(), idx.tolist()):
+            c = self.datasets[s][i]
+            c["meta"]["mix_source"] = self.mix.names[s]
+            c["meta"]["mix_epoch"] = epoch
+            c["meta"]["mix_position"] = pos
+            out.append(c)
+        return out
+
+    def clip_at(self, position: int, epoch=None) -> dict:
+        """Map-style access: the decoded clip at global ``position`` of ``epoch`` (default: the current)."""
+        e = self.epoch if epoch is None else int(epoch)
+        return self._read(e, np.array([int(position)], np.int64))[0]
+
+    def batch_at(self, b: int, epoch=None, consumed: int = 0):
+        """This rank's ``b``-th batch of ``epoch`` counted from ``consumed`` (collated with collate_fn)."""
+        e = self.epoch if epoch is None else int(epoch)
+        clips = self._read(e, self.local_positions(b, consumed))
+        return self.collate_fn(clips) if self.collate_fn is not None else clips
+
+    def __iter__(self):
+        from torch.utils.data import get_worker_info
+
+        info = get_worker_info()
+        wid, nw = (0, 1) if info is None else (info.id, info.num_workers)
+        epoch, consumed = self.epoch, self.consumed_samples
+        for b in range(wid, self.mix.global_batches(self.global_batch, consumed), nw):
+            yield self.batch_at(b, epoch, consumed)
+
+    def dataloader(self, num_workers: int = 0, **kwargs) -> "MixLoader":
+        """A DataLoader over this dataset that keeps ``consumed_samples`` right in the calling process."""
+        return MixLoader(self, num_workers=num_workers, **kwargs)
+
+    def __repr__(self):
+        return (f"MixDataset({', '.join(self.mix.names)}; rank {self.rank}/{self.world_size}, batch "
+                f"{self.batch_size}, epoch {self.epoch}, consumed {self.consumed_samples})")
+
+
+def _make_mix_dataset():
+    from torch.utils.data import IterableDataset
+
+    return type("MixDataset", (_MixDatasetBase, IterableDataset),
+                {"__doc__": _MixDatasetBase.__doc__, "__module__": __package__, "__qualname__": "MixDataset"})
+
+
+def __getattr__(name):
+    # MixDataset subclasses torch's IterableDataset; it is made on first use so that importing gwdata.mix (and
+    # running `gwdata mix`) does not import torch. Its __module__ is the package, gwdata.mix, whose __getattr__
+    # forwards here: its repr and pickled name (spawn workers) stay gwdata.mix.MixDataset.
+    if name == "MixDataset":
+        cls = globals()["MixDataset"] = _make_mix_dataset()
+        return cls
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+class MixLoader:
+    """DataLoader wrapper: iterating yields the remaining batches of the current epoch, counting each batch as
+    consumed when it is handed out; after the last batch the dataset moves to the next epoch (position 0).
+
+    ``state_dict()`` / ``load_state_dict()`` / ``set_epoch()`` / ``len()`` forward to the dataset. Not
+    persistent workers (their dataset copies would not see the new epoch or position), always in order.
+    """
+
+    def __init__(self, dataset: "MixDataset", num_workers: int = 0, **kwargs):
+        from torch.utils.data import DataLoader
+
+        if kwargs.pop("persistent_workers", False):
+            raise ValueError("MixLoader does not support persistent_workers (workers would keep a stale epoch)")
+        if kwargs.get("batch_size", None) is not None or "sampler" in kwargs or "shuffle" in kwargs:
+            raise ValueError("MixDataset batches itself: leave batch_size/sampler/shuffle unset")
+        if kwargs.get("in_order", True) is not True:
+            raise ValueError("MixLoader needs in_order=True (the stream order is the resumption state)")
+        kwargs.pop("batch_size", None)
+        self.dataset = dataset
+        self.num_workers = int(num_workers)
+        self._loader_kwargs = dict(kwargs)
+        self._DataLoader = DataLoader
+
+    def __iter__(self):
+        ds = self.dataset
+        loader = self._DataLoader(ds, batch_size=None, num_workers=self.num_workers, **self._loader_kwargs)
+        epoch = ds.epoch
+        for batch in loader:
+            ds.consumed_samples += ds.global_batch
+            yield batch
+        if ds.epoch == epoch:
+            ds.epoch = epoch + 1
+            ds.consumed_samples = 0
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.dataset.set_epoch(epoch)
+
+    def state_dict(self) -> dict:
+        return self.dataset.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.dataset.load_state_dict(state)
