@@ -51,14 +51,16 @@ def test_shard_rotation_by_clips_and_bytes(tmp_path):
 
 
 def test_killed_writer_leaves_no_partial_shard(tmp_path):
+    """SIGKILL mid-shard: shards under a final name are complete; the one being written is only a temp file."""
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     script = textwrap.dedent(f"""
-        import sys, time
-        sys.path.insert(0, {os.getcwd()!r})
+        import sys
+        sys.path.insert(0, {repo!r})
         from gwdata.shards import ShardSetWriter
-        w = ShardSetWriter({str(tmp_path)!r}, "kill", max_clips=1000)
-        for i in range(100000):
+        w = ShardSetWriter({str(tmp_path)!r}, "kill", max_clips=200)
+        for i in range(10 ** 7):
             w.add_clip(f"k{{i}}", {{"a.bin": b"x" * 10000}})
-            if i == 50:
+            if i == 250:
                 print("writing", flush=True)
         """)
     p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE)
@@ -67,8 +69,13 @@ def test_killed_writer_leaves_no_partial_shard(tmp_path):
     p.send_signal(signal.SIGKILL)
     p.wait()
     files = sorted(os.listdir(tmp_path / "shards"))
-    assert files and all(".tmp-" in f for f in files), files
-    assert not any(f.endswith(".tar") for f in files)
+    final = [f for f in files if f.endswith(".tar")]
+    temps = [f for f in files if ".tmp-" in f]
+    assert len(temps) <= 1 and len(final) + len(temps) == len(files), files
+    assert final, files  # at least the first shard was finished before the kill
+    for f in final:
+        with tarfile.open(tmp_path / "shards" / f) as tf:
+            assert len(tf.getmembers()) == 200  # complete, never partial
 
 
 def test_merge_refuses_duplicate_keys(tmp_path):
