@@ -11,7 +11,8 @@ Allowed globals (and why):
   name them; calling them builds data, nothing else).
 - ``collections.OrderedDict``: a plain dict subclass some writers emit.
 - ``_codecs.encode``: protocol 2 pickles encode ``bytes`` as ``_codecs.encode(str, 'latin1')``.
-- numpy: ``ndarray``, ``dtype``, ``core.multiarray._reconstruct`` (array rebuild), ``core.multiarray.scalar``
+- numpy: ``ndarray``, ``dtype`` (a BUILD may restore only a plain dtype's own state, see
+  :func:`_check_dtype_state`, and only arrays and dtypes may be BUILD targets at all), ``core.multiarray._reconstruct`` (array rebuild), ``core.multiarray.scalar``
   (numpy scalars) and ``core.numeric._frombuffer`` (protocol-5 arrays); numpy 2 writes the same names under
   ``numpy._core``, which are mapped onto this numpy's modules.
 """
@@ -63,7 +64,25 @@ def _resolve(module: str, name: str):
     return None
 
 
-class _AllowListUnpickler(pickle.Unpickler):
+def _check_dtype_state(dtype: np.dtype, state, path) -> None:
+    """Refuse a BUILD that would give a dtype fields, a subarray or flags other than its own.
+
+    numpy's ``dtype.__setstate__`` trusts its state: a crafted one can declare an object field with the
+    list-pickle flag cleared, after which an allowed array rebuild turns raw file bytes into object pointers
+    (memory corruption). Data pickles only ever restore plain dtypes with their own flags.
+    """
+    ok = (isinstance(state, tuple) and len(state) in (8, 9) and state[2] is None and state[3] is None
+          and state[4] is None and isinstance(state[7], int) and state[7] == dtype.flags)
+    if not ok:
+        raise BadInput("pickle restores a numpy dtype with fields, a subarray or foreign flags; a data pickle "
+                       "never needs that, refusing to load it", path)
+
+
+class _AllowListUnpickler(pickle._Unpickler):
+    """Pure-Python unpickler (its BUILD opcode can be checked; the C one's cannot) with an allow-list."""
+
+    dispatch = dict(pickle._Unpickler.dispatch)
+
     def __init__(self, file, path):
         super().__init__(file)
         self._path = path
@@ -74,6 +93,17 @@ class _AllowListUnpickler(pickle.Unpickler):
             raise BadInput(f"pickle references {module}.{name}, which is not on the allow-list of a data pickle "
                            "(builtin containers and numpy arrays only); refusing to load it", self._path)
         return obj
+
+    def load_build(self):
+        inst, state = self.stack[-2], self.stack[-1]
+        if isinstance(inst, np.dtype):
+            _check_dtype_state(inst, state, self._path)
+        elif not isinstance(inst, np.ndarray):
+            raise BadInput(f"pickle sets the state of a {type(inst).__name__} object; a data pickle only "
+                           "restores arrays and dtypes, refusing to load it", self._path)
+        super().load_build()
+
+    dispatch[pickle.BUILD[0]] = load_build
 
 
 def loads(data: bytes, path="<bytes>"):
