@@ -6,8 +6,6 @@ from pathlib import Path
 
 import click
 
-from .errors import GwdataError
-
 
 @click.command("mix")
 @click.argument("manifests", nargs=-1, required=True, type=click.Path())
@@ -23,7 +21,8 @@ from .errors import GwdataError
 @click.option("--epoch-source", default=None, metavar="NAME",
               help="Make one epoch one pass over this source (the shortest epoch holding each of its clips once).")
 @click.option("--split", default=None,
-              help="Required split of every source; a source folder holding SPLIT/manifest.json selects it.")
+              help="Require every source to have this one split name (a source folder holding SPLIT/manifest.json "
+                   "selects it). Datasets name splits differently, so without it differing names are a note.")
 def mix(manifests, ratio, out, seed, epoch_clips, epoch_source, split):
     """Mix converted datasets at an exact ratio: write a mix manifest for gwdata.mix.MixDataset.
 
@@ -32,9 +31,8 @@ def mix(manifests, ratio, out, seed, epoch_clips, epoch_source, split):
     """
     from . import mix as mixlib
 
-    if epoch_clips is not None and epoch_source is not None:
-        raise GwdataError("give --epoch-clips or --epoch-source, not both")
-    # GwdataError (MixError) reaches the cli group, which prints it as one line with exit code 2
+    # build_mix checks the options (e.g. --epoch-clips with --epoch-source); its MixError (a GwdataError) reaches
+    # the cli group, which prints it as one line with exit code 2
     m = mixlib.write_mix(list(manifests), ratio, out, seed=seed, epoch_clips=epoch_clips,
                          epoch_source=epoch_source, split=split)
     click.echo(f"wrote {Path(out)} ({len(m.names)} sources, split {m.doc.get('split')})")

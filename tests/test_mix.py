@@ -201,6 +201,7 @@ def test_command_writes_a_canonical_mix(data, tmp_path):
     code, text = _run([*(data / n for n, _ in SOURCES), "--ratio", "10:10:1:1", "--out", out, "--seed", 3])
     assert code == 0, text
     assert "period 22" in text and "paralleldomain" in text and "repeats" in text and "5/11" in text
+    assert "loader: an epoch is ceil(62 / G) batches per rank" in text and "tail batch" in text
     doc = json.loads(out.read_text())
     assert doc["schema_version"] == "gwdata.mix/1" and doc["seed"] == 3 and doc["ratio"] == [10, 10, 1, 1]
     assert doc["weights_exact"] == ["5/11", "5/11", "1/22", "1/22"]
@@ -238,6 +239,10 @@ def test_command_epoch_options(data, tmp_path):
     assert code == 2 and "waymo" in text and "openscene" in text
     code, text = _run([*srcs, "--ratio", "1.5:1.5:0.25:0.25", "--out", out])
     assert code == 0 and M.load_mix(out).ratio == [6, 6, 1, 1]
+    with pytest.raises(M.MixError, match="not both"):  # the one check of the conflict, in build_mix
+        M.build_mix(srcs, "10:10:1:1", out, epoch_clips=10, epoch_source="nuscenes")
+    with pytest.raises(M.MixError, match="must be positive"):  # non-text ratios: integer_ratio's check
+        M.build_mix(srcs, [10, 10, 0, 1], out)
 
 
 def _one_line_error(code, text, *needles):
@@ -324,11 +329,13 @@ def _stream(mix_path, workers, state=None, stop=None, **kw):
 def test_stream_matches_schedule_for_any_worker_count(mix_path):
     mix = M.load_mix(mix_path)
     ref, state, ds = _stream(mix_path, 0)
-    assert len(ref) == mix.epoch_clips // 4 == len(M.MixDataset(mix_path, fields=["meta"], batch_size=4))
+    assert mix.epoch_clips == 62  # 15 whole batches of 4 and a tail batch of 2
+    assert len(ref) == 16 == len(M.MixDataset(mix_path, fields=["meta"], batch_size=4))
+    assert [len(b) for b in ref] == [4] * 15 + [2]
     assert state["epoch"] == 1 and state["consumed_samples"] == 0  # the loader moved on to the next epoch
     src, clip = M.schedule(mix_path, 0, 0, mix.epoch_clips)
     flat = [x for b in ref for x in b]
-    assert [p for _, _, p in flat] == list(range(len(flat)))
+    assert [p for _, _, p in flat] == list(range(mix.epoch_clips))  # nothing omitted
     assert [(n, k) for n, k, _ in flat] == [(mix.names[s], ds.datasets[s].keys[c]) for s, c in
                                              zip(src[:len(flat)], clip[:len(flat)])]
     for k in (1, 2):
@@ -338,12 +345,16 @@ def test_stream_matches_schedule_for_any_worker_count(mix_path):
 def test_resume_with_other_worker_count(mix_path):
     ref, _, _ = _stream(mix_path, 0)
     rng = np.random.default_rng(2024)
-    for first, second in ((1, 2), (2, 0), (0, 1)):
-        stop = int(rng.integers(1, len(ref)))
+    stops = [int(rng.integers(1, len(ref) - 1)) for _ in range(3)] + [len(ref) - 1, len(ref) - 1]
+    for (first, second), stop in zip(((1, 2), (2, 0), (0, 1), (2, 1), (0, 2)), stops):
         head, state, _ = _stream(mix_path, first, stop=stop)
         assert state["consumed_samples"] == 4 * stop and state["epoch"] == 0
         tail, _, _ = _stream(mix_path, second, state=state)
         assert head + tail == ref, (first, second, stop)
+    # stopped after the tail batch, before the loader moved on: nothing is left of the epoch
+    head, state, ds = _stream(mix_path, 1, stop=len(ref))
+    assert head == ref and state["consumed_samples"] == 62 and len(ds) == 0
+    assert _stream(mix_path, 0, state=state)[0] == []
 
 
 def test_next_epoch_and_state_checks(mix_path, data, tmp_path):
@@ -363,29 +374,132 @@ def test_next_epoch_and_state_checks(mix_path, data, tmp_path):
         M.MixDataset(other, fields=["meta"]).load_state_dict(ds.state_dict())
     with pytest.raises(ValueError, match="persistent_workers"):
         ds.dataloader(num_workers=1, persistent_workers=True)
-    with pytest.raises(ValueError, match="shorter than one global batch"):
-        M.MixDataset(mix_path, fields=["meta"], batch_size=mix.epoch_clips + 1)
+    # an epoch shorter than one global batch is a single tail batch
+    short = M.MixDataset(mix_path, fields=["meta"], batch_size=mix.epoch_clips + 1)
+    assert len(short) == 1
+    assert [m["mix_position"] for b in short.dataloader() for m in b["meta"]] == list(range(mix.epoch_clips))
+
+
+def _served(mix, W, B, consumed=0):
+    """Per rank: the list of (positions, padding) batches left after ``consumed``, from Mix.batch_positions."""
+    n = mix.global_batches(W * B, consumed)
+    return [[mix.batch_positions(W, B, r, b, consumed) for b in range(n)] for r in range(W)]
+
+
+@pytest.mark.parametrize("N,W,B", [(62, 3, 2), (60, 3, 4), (61, 4, 5), (63, 4, 5), (80, 4, 5), (7, 8, 1),
+                                   (1, 3, 2), (5, 2, 8), (103, 5, 4), (100, 7, 3), (32, 1, 32), (33, 1, 32)])
+def test_ranks_partition_every_epoch_shape(N, W, B):
+    """Union of all ranks' non-padding positions == range(N) once; equal batch counts; padding only in the
+    tail, only on ranks that would otherwise have nothing (covers T < W, T >= W and T = 0)."""
+    mix = M.Mix({"schema_version": M.MIX_SCHEMA, "ratio": [3, 1], "seed": 1, "epoch": {"clips": N},
+                 "sources": [{"name": "a", "clips": 10}, {"name": "b", "clips": 4}]})
+    G = W * B
+    T = N % G
+    for consumed in sorted({0, N - T, N - T + (T > 1), max(0, N - T - G + 3), N - 1}):
+        per_rank = _served(mix, W, B, consumed)
+        assert {len(b) for b in per_rank} == {math.ceil((N - consumed) / G)}  # same on every rank
+        served = []
+        for r, batches in enumerate(per_rank):
+            for b, (pos, pad) in enumerate(batches):
+                assert 1 <= len(pos) <= B and np.all(np.diff(pos) == 1)  # contiguous, never empty
+                last = b == len(batches) - 1
+                if pad:
+                    assert last and len(pos) == 1 and int(pos[0]) < W  # a repeat of a first position
+                else:
+                    served.extend(pos.tolist())
+                    if not last or (N - consumed) % G == 0:
+                        assert len(pos) == B
+        assert sorted(served) == list(range(consumed, N)), (consumed, served)
+        t = (N - consumed) % G
+        pads = [r for r, batches in enumerate(per_rank) if batches and batches[-1][1]]
+        assert pads == (list(range(t, W)) if 0 < t < W else [])
+        if t:
+            sizes = [len(batches[-1][0]) for batches in per_rank if not batches[-1][1]]
+            assert max(sizes) - min(sizes) <= 1 and sum(sizes) == t
+            assert sizes == sorted(sizes, reverse=True)
+    with pytest.raises(IndexError):
+        mix.batch_positions(W, B, 0, mix.global_batches(G))
+
+
+def test_plan_says_whether_there_is_a_tail(mix_path):
+    mix = M.load_mix(mix_path)  # 62 clips
+
+    def line(W, B):
+        (text,) = mix.loader_lines(W, B)
+        return text
+
+    assert "no tail batch (62 is a multiple of 31)" in line(1, 31)
+    assert "16 batches per rank" in line(1, 4) and "tail batch of 2 positions (2 positions per rank)" in line(1, 4)
+    assert "tail batch of 62 positions (8 positions on ranks 0-5, 7 on ranks 6-7)" in line(8, 8)
+    assert "11 batches per rank" in line(3, 2) and "1 padding clip (mix_padding) on rank 2" in line(3, 2)
+    assert "tail batch" in "".join(mix.plan_lines())
+    assert M.MixDataset(mix_path, fields=["meta"], rank=1, world_size=3, batch_size=2).plan_lines()[-1] == line(3, 2)
 
 
 def test_ranks_partition_the_epoch(mix_path, monkeypatch):
-    mix = M.load_mix(mix_path)
-    W, B = 3, 2
+    W, B = 3, 2  # 62 = 10 global batches of 6 and a tail of 2: ranks 0, 1 get one position, rank 2 padding
     G = W * B
     per_rank = []
     for r in range(W):
         batches, _, _ = _stream(mix_path, r % 2, rank=r, world_size=W, batch_size=B)
         per_rank.append(batches)
-    assert len({len(b) for b in per_rank}) == 1 and len(per_rank[0]) == mix.epoch_clips // G
+    assert {len(b) for b in per_rank} == {11} == {len(M.MixDataset(mix_path, fields=["meta"], rank=r, world_size=W,
+                                                                    batch_size=B)) for r in range(W)}
     for r, batches in enumerate(per_rank):
-        for b, batch in enumerate(batches):
+        for b, batch in enumerate(batches[:-1]):
             assert [p for _, _, p in batch] == list(range(b * G + r * B, b * G + (r + 1) * B))
+    assert [[p for _, _, p in b[-1]] for b in per_rank] == [[60], [61], [0]]
+    assert per_rank[2][-1][0][:2] == per_rank[0][0][0][:2]  # the padding repeats position 0's clip
     positions = sorted(p for batches in per_rank for batch in batches for _, _, p in batch)
-    assert positions == list(range(len(per_rank[0]) * G))
+    assert positions == [0] + list(range(62))
+    ds = M.MixDataset(mix_path, fields=["meta"], rank=2, world_size=W, batch_size=B)
+    assert [m["mix_padding"] for b in ds.dataloader() for m in b["meta"]] == [False] * 20 + [True]
+    assert ds.consumed_samples == 0 and ds.epoch == 1
     monkeypatch.setenv("RANK", "2")
     monkeypatch.setenv("WORLD_SIZE", "3")
     ds = M.MixDataset(mix_path, fields=["meta"], batch_size=B)
     assert (ds.rank, ds.world_size, ds.global_batch) == (2, 3, 6)
     assert [m["mix_position"] for m in ds.batch_at(0)["meta"]] == [4, 5]
+
+
+def _ranks_after(mix_path, state, W, B, workers=0):
+    """All W ranks resuming from ``state``: their non-padding (source, key, position), rank by rank, the padding
+    positions, and each rank's batch count."""
+    served, padding, counts = [], [], []
+    for r in range(W):
+        ds = M.MixDataset(mix_path, fields=["meta"], rank=r, world_size=W, batch_size=B)
+        ds.load_state_dict(state)
+        n = 0
+        for batch in ds.dataloader(num_workers=workers):
+            n += 1
+            for m in batch["meta"]:
+                (padding if m["mix_padding"] else served).append((m["mix_source"], m["key"], m["mix_position"]))
+        counts.append(n)
+    return served, padding, counts
+
+
+def test_ddp_resume_around_the_tail(mix_path):
+    """Resume with 3 ranks x 2 right before the tail batch, in the middle of the epoch, and (from a run with
+    other sizes) inside the tail: the ranks serve exactly the positions left, in equal batch counts."""
+    ref = [x for b in _stream(mix_path, 0)[0] for x in b]  # positions 0..61 in order, with their clips
+    W, B = 3, 2
+    for stop in (10, 4):  # 10: right before the tail batch (consumed 60); 4: mid-epoch
+        head, state, _ = _stream(mix_path, 1, stop=stop, rank=1, world_size=W, batch_size=B)
+        assert state["consumed_samples"] == 6 * stop
+        for workers in (0, 2):
+            served, padding, counts = _ranks_after(mix_path, state, W, B, workers)
+            assert counts == [11 - stop] * 3 and padding == [ref[0]]
+            assert sorted(served, key=lambda x: x[2]) == ref[6 * stop:]
+    # a single-GPU run with batch 3 stopped after 19 batches (consumed 57) resumes on 3 ranks x 2: the 5 positions
+    # left are one tail batch of 2 / 2 / 1 positions
+    _, state, _ = _stream(mix_path, 0, stop=19, batch_size=3)
+    assert state["consumed_samples"] == 57
+    served, padding, counts = _ranks_after(mix_path, state, W, B, workers=1)
+    assert counts == [1, 1, 1] and served == ref[57:] and padding == []
+    # consumed 60 from a batch-4 run: 2 positions left for 3 ranks, rank 2 gets padding
+    _, state, _ = _stream(mix_path, 0, stop=15)
+    served, padding, counts = _ranks_after(mix_path, state, W, B)
+    assert counts == [1, 1, 1] and served == ref[60:] and padding == [ref[0]]
 
 
 def test_fields_frames_and_map_access(mix_path):

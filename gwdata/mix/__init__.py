@@ -20,11 +20,18 @@ possible, and no clip repeats before all of its source's clips have been seen.
 
 **The loader.** :class:`MixDataset` cuts each epoch into global batches of ``G = world_size * batch_size``
 consecutive schedule positions; rank ``r`` takes positions ``[b*G + r*B, b*G + (r+1)*B)`` of global batch ``b``,
-so every rank's batch is a contiguous window of the schedule and keeps the mixture. The epoch is truncated to a
-multiple of ``G`` (at most ``G - 1`` positions dropped at its end), so all ranks get the same number of batches.
-DataLoader worker ``w`` of ``k`` produces local batches ``w, w+k, ...``; the DataLoader returns worker outputs
-round-robin, so the stream is the same for every ``k``. ``consumed_samples`` (global positions consumed in the
-epoch) is the whole resumption state.
+so every rank's batch is a contiguous window of the schedule and keeps the mixture. Nothing is dropped: when
+``G`` does not divide ``N``, the last global batch is a *tail batch* holding the ``T = N mod G`` remaining
+positions, split across the ranks in contiguous pieces of ``T // world_size`` or one more (the larger pieces to
+the lower ranks). If ``T < world_size``, ranks ``r >= T`` would get an empty piece; instead their tail batch is
+one repeat of position ``r - T`` (the epoch's first positions), flagged ``meta["mix_padding"] = True`` so a
+trainer can mask it (every other clip has ``mix_padding = False``). So every rank gets the same number of
+batches, ``ceil(N / G)``, and every scheduled position is served exactly once per epoch (padding excepted);
+per-rank tail batches may be smaller than ``batch_size``. DataLoader worker ``w`` of ``k`` produces local batches
+``w, w+k, ...``; the DataLoader returns worker outputs round-robin, so the stream is the same for every ``k``.
+``consumed_samples`` (schedule positions served in the epoch: ``G`` per whole global batch, ``T`` for the tail)
+is the whole resumption state; resuming with another world size or batch size cuts the rest of the epoch into
+the new global batches from there, with a tail batch of its own.
 
 The package, one module per part: :mod:`~gwdata.mix.ratio` (ratios and the period), :mod:`~gwdata.mix.permutation`
 (the keyed permutations), :mod:`~gwdata.mix.manifest` (:class:`Mix`, :func:`load_mix`, :func:`schedule`),

@@ -85,7 +85,7 @@ def build_mix(manifests, ratio, out, seed: int = 0, epoch_clips=None, epoch_sour
             neither: the total clips of all sources.
         split: required split of every source (a folder given as source may hold ``<split>/manifest.json``).
     """
-    if epoch_clips is not None and epoch_source is not None:
+    if epoch_clips is not None and epoch_source is not None:  # the one check (gwdata mix relies on it)
         raise MixError("give --epoch-clips or --epoch-source, not both")
     if not manifests:
         raise MixError("no source manifests given")
@@ -125,9 +125,7 @@ def build_mix(manifests, ratio, out, seed: int = 0, epoch_clips=None, epoch_sour
     fracs = parse_ratio(ratio, names) if isinstance(ratio, str) else [Fraction(r) for r in ratio]
     if len(fracs) != len(names):
         raise MixError(f"{len(fracs)} ratio parts for {len(names)} sources")
-    if any(f <= 0 for f in fracs):
-        raise MixError("ratio parts must be positive")
-    ints, exact = integer_ratio(fracs)
+    ints, exact = integer_ratio(fracs)  # refuses parts <= 0 (parse_ratio already did for text)
     R = sum(ints)
     labels = build_period(ints)
     if epoch_source is not None:

@@ -31,7 +31,7 @@ def collate(clips):
     """List of clip dicts -> one dict of batched torch tensors.
 
     Arrays are stacked along a new first axis (dtypes kept); ``meta`` becomes a list of dicts; ``agents``
-    becomes {"boxes": (B, 9, Nmax, 7), "valid": (B, 9, Nmax) with False padding, "track_ids": list of lists}.
+    becomes {"boxes": (B, 9, Nmax, 7), "valid": (B, 9, Nmax) with False padding, "track_ids"/"categories": lists of lists}.
     """
     import torch
 
@@ -58,5 +58,6 @@ def collate(clips):
             boxes[i, :, :m] = a["boxes"]
             valid[i, :, :m] = a["valid"]
         out["agents"] = {"boxes": torch.from_numpy(boxes), "valid": torch.from_numpy(valid),  # small
-                         "track_ids": [[str(t) for t in a["track_ids"]] for a in ag]}
+                         "track_ids": [[str(t) for t in a["track_ids"]] for a in ag],
+                         "categories": [[str(t) for t in a.get("categories", ())] for a in ag]}
     return out

@@ -29,7 +29,11 @@ class _MixDatasetBase:
     """The mix as a torch IterableDataset of per-rank collated batches.
 
     Use ``ds.dataloader(num_workers=k)`` (or ``DataLoader(ds, batch_size=None, num_workers=k)``, but then the
-    consumed counter is not advanced). Every rank gets ``(N - consumed) // (world_size * batch_size)`` batches.
+    consumed counter is not advanced). Every rank gets ``ceil((N - consumed) / (world_size * batch_size))``
+    batches and every epoch position is served exactly once: the last batch of an epoch is a tail batch that may
+    be smaller than ``batch_size`` (see :meth:`Mix.batch_positions`); where it holds fewer positions than there
+    are ranks, the ranks left over get one padding clip each, flagged ``meta["mix_padding"]`` (mask it out of the
+    loss).
 
     Args:
         mix_path: a mix manifest written by ``gwdata mix``.
@@ -39,8 +43,9 @@ class _MixDatasetBase:
             "rel_pose"], frames={"depth": "obs"}``).
         batch_size: clips per rank and batch.
         collate_fn: applied to each batch's list of clip dicts (default :func:`collate`; None: yield the list).
-    Each clip's ``meta`` gains ``mix_source`` (source name), ``mix_epoch`` and ``mix_position`` (its global
-    position in the epoch); ``meta["key"]`` and ``meta["source"]`` name the clip.
+    Each clip's ``meta`` gains ``mix_source`` (source name), ``mix_epoch``, ``mix_position`` (its global
+    position in the epoch) and ``mix_padding`` (True only for tail padding, a repeat of an epoch position
+    served elsewhere); ``meta["key"]`` and ``meta["source"]`` name the clip.
     """
 
     def __init__(self, mix_path, epoch: int = 0, rank=None, world_size=None, fields=None, frames=None,
@@ -59,9 +64,6 @@ class _MixDatasetBase:
         if self.batch_size < 1:
             raise ValueError("batch_size must be positive")
         self.global_batch = self.world_size * self.batch_size
-        if self.mix.epoch_clips < self.global_batch:
-            raise ValueError(f"the epoch ({self.mix.epoch_clips} clips) is shorter than one global batch "
-                             f"({self.world_size} x {self.batch_size})")
         self.fields, self.frames = fields, frames
         self.collate_fn = collate_fn
         self.datasets = [open_dataset(p, fields=fields, frames=frames) for p in paths]
@@ -77,8 +79,18 @@ class _MixDatasetBase:
         return self.mix.global_batches(self.global_batch)
 
     def __len__(self) -> int:
-        """Batches left in the current epoch on this rank."""
+        """Batches left in the current epoch on this rank (the same on every rank; a tail batch counts as one)."""
         return self.mix.global_batches(self.global_batch, self.consumed_samples)
+
+    def batch_samples(self, consumed=None) -> int:
+        """Epoch positions one global batch starting at ``consumed`` (default: the current) serves: ``G``, or
+        the tail's size for the epoch's last batch (what ``consumed_samples`` advances by)."""
+        c = self.consumed_samples if consumed is None else int(consumed)
+        return max(0, min(self.global_batch, self.mix.epoch_clips - c))
+
+    def plan_lines(self) -> list:
+        """The mix plan for this world size and batch size (batches per epoch, the tail batch)."""
+        return self.mix.plan_lines(self.world_size, self.batch_size)
 
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch; switching to a different epoch restarts it at position 0 (same epoch: no-op)."""
@@ -110,12 +122,17 @@ class _MixDatasetBase:
 
     # -- reading -------------------------------------------------------------------------------------------
     def local_positions(self, b: int, consumed=None) -> np.ndarray:
-        """Epoch positions of this rank's ``b``-th batch counted from ``consumed`` (default: the current)."""
-        start = (self.consumed_samples if consumed is None else int(consumed)) + int(b) * self.global_batch \
-            + self.rank * self.batch_size
-        return np.arange(start, start + self.batch_size, dtype=np.int64)
+        """Epoch positions of this rank's ``b``-th batch counted from ``consumed`` (default: the current);
+        see :meth:`local_batch` for whether they are padding."""
+        return self.local_batch(b, consumed)[0]
 
-    def _read(self, epoch: int, positions: np.ndarray) -> list:
+    def local_batch(self, b: int, consumed=None):
+        """(positions, padding) of this rank's ``b``-th batch counted from ``consumed`` (default: the current)."""
+        c = self.consumed_samples if consumed is None else int(consumed)
+        return self.mix.batch_positions(self.world_size, self.batch_size, self.rank, b, c)
+
+    def _read(self, epoch: int, positions: np.ndarray, padding: bool = False) -> list:
+        # positions are always one contiguous range
         src, idx = self.mix.schedule(epoch, int(positions[0]), int(positions[-1]) + 1)
         out = []
         for pos, s, i in zip(positions.tolist(), src.tolist(), idx.tolist()):
@@ -123,6 +140,7 @@ class _MixDatasetBase:
             c["meta"]["mix_source"] = self.mix.names[s]
             c["meta"]["mix_epoch"] = epoch
             c["meta"]["mix_position"] = pos
+            c["meta"]["mix_padding"] = padding
             out.append(c)
         return out
 
@@ -134,7 +152,7 @@ class _MixDatasetBase:
     def batch_at(self, b: int, epoch=None, consumed: int = 0):
         """This rank's ``b``-th batch of ``epoch`` counted from ``consumed`` (collated with collate_fn)."""
         e = self.epoch if epoch is None else int(epoch)
-        clips = self._read(e, self.local_positions(b, consumed))
+        clips = self._read(e, *self.local_batch(b, consumed))
         return self.collate_fn(clips) if self.collate_fn is not None else clips
 
     def __iter__(self):
@@ -173,14 +191,15 @@ def __getattr__(name):
 
 
 class MixLoader:
-    """DataLoader wrapper: iterating yields the remaining batches of the current epoch, counting each batch as
-    consumed when it is handed out; after the last batch the dataset moves to the next epoch (position 0).
+    """DataLoader wrapper: iterating yields the remaining batches of the current epoch, counting each batch's
+    global positions (``G``, or the tail's size) as consumed when it is handed out; after the last batch the
+    dataset moves to the next epoch (position 0).
 
     ``state_dict()`` / ``load_state_dict()`` / ``set_epoch()`` / ``len()`` forward to the dataset. Not
     persistent workers (their dataset copies would not see the new epoch or position), always in order.
     """
 
-    def __init__(self, dataset: "MixDataset", num_workers: int = 0, **kwargs):
+    def __init__(self, dataset: _MixDatasetBase, num_workers: int = 0, **kwargs):
         from torch.utils.data import DataLoader
 
         if kwargs.pop("persistent_workers", False):
@@ -200,7 +219,7 @@ class MixLoader:
         loader = self._DataLoader(ds, batch_size=None, num_workers=self.num_workers, **self._loader_kwargs)
         epoch = ds.epoch
         for batch in loader:
-            ds.consumed_samples += ds.global_batch
+            ds.consumed_samples += ds.batch_samples()  # G, or the tail's size for the last batch
             yield batch
         if ds.epoch == epoch:
             ds.epoch = epoch + 1

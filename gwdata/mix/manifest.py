@@ -156,11 +156,75 @@ class Mix:
         return (parts[0] if len(parts) == 1 else np.concatenate(parts)).astype(np.int64)
 
     def global_batches(self, global_batch: int, consumed: int = 0) -> int:
-        """Whole global batches left in an epoch after ``consumed`` positions (the tail is dropped)."""
-        return max(0, (self.epoch_clips - int(consumed)) // int(global_batch))
+        """Global batches left in an epoch after ``consumed`` positions: the whole ones, plus one tail batch when
+        ``global_batch`` does not divide the positions left (nothing is dropped)."""
+        left = max(0, self.epoch_clips - int(consumed))
+        return -(-left // int(global_batch))
 
-    def plan_lines(self) -> list:
-        """Human-readable plan: clips per source per epoch, repeats, weights."""
+    def tail_size(self, global_batch: int, consumed: int = 0) -> int:
+        """Positions in the epoch's tail batch after ``consumed`` (0: no tail batch, every batch is whole)."""
+        return max(0, self.epoch_clips - int(consumed)) % int(global_batch)
+
+    def batch_positions(self, world_size: int, batch_size: int, rank: int, b: int, consumed: int = 0):
+        """Epoch positions of rank ``rank``'s ``b``-th batch counted from ``consumed``, and whether it is padding.
+
+        Whole global batches of ``G = world_size * batch_size`` positions give rank r the slice
+        ``[r * batch_size, (r + 1) * batch_size)``. The tail batch (the ``T = (N - consumed) % G`` last positions)
+        is split into contiguous pieces of ``T // world_size`` or one more (the larger ones to the lower ranks).
+        When ``T < world_size`` the ranks ``r >= T`` would get nothing: their tail batch is one repeat of
+        position ``(r - T) % N``, the epoch's first positions, returned with ``padding=True``.
+        """
+        W, B, r, b, c = int(world_size), int(batch_size), int(rank), int(b), int(consumed)
+        G = W * B
+        if not 0 <= r < W or B < 1:
+            raise ValueError(f"rank {r} outside world size {W}, or batch size {B} < 1")
+        n_batches = self.global_batches(G, c)
+        if not 0 <= b < n_batches:
+            raise IndexError(f"batch {b} outside the {n_batches} batches left after position {c}")
+        full = (self.epoch_clips - c) // G
+        if b < full:
+            start = c + b * G + r * B
+            return np.arange(start, start + B, dtype=np.int64), False
+        T = self.tail_size(G, c)
+        q, m = divmod(T, W)
+        size = q + (r < m)
+        if size == 0:
+            p = (r - T) % self.epoch_clips
+            return np.arange(p, p + 1, dtype=np.int64), True
+        start = self.epoch_clips - T + r * q + min(r, m)
+        return np.arange(start, start + size, dtype=np.int64), False
+
+    def loader_lines(self, world_size=None, batch_size=None) -> list:
+        """Plan lines on how the loader cuts an epoch (for one world size and batch size, when given)."""
+        N = self.epoch_clips
+        if world_size is None or batch_size is None:
+            return [f"  loader: an epoch is ceil({N} / G) batches per rank, G = world_size x batch_size, and nothing",
+                    f"          is dropped: when G does not divide {N}, the last is a tail batch of the {N} mod G "
+                    f"positions left,",
+                    "          split over the ranks (a rank left without one gets 1 padding clip, meta mix_padding)"]
+        W, B = int(world_size), int(batch_size)
+        G = W * B
+        T = self.tail_size(G)
+        n = self.global_batches(G)
+
+        def ranks(a, b):
+            return f"rank {a}" if a == b else f"ranks {a}-{b}"
+
+        head = f"  loader: world size {W} x batch {B} = {G}: {n} batch{'es' if n != 1 else ''} per rank per epoch, "
+        if T == 0:
+            return [head + f"no tail batch ({N} is a multiple of {G})"]
+        q, m = divmod(T, W)
+        if T < W:
+            split = f"1 position on {ranks(0, T - 1)}, 1 padding clip (mix_padding) on {ranks(T, W - 1)}"
+        elif m == 0:
+            split = f"{q} positions per rank"
+        else:
+            split = f"{q + 1} positions on {ranks(0, m - 1)}, {q} on {ranks(m, W - 1)}"
+        return [head + f"the last a tail batch of {T} positions ({split})"]
+
+    def plan_lines(self, world_size=None, batch_size=None) -> list:
+        """Human-readable plan: clips per source per epoch, repeats, weights, and how the loader cuts an epoch
+        (for ``world_size`` x ``batch_size`` when given: whether there is a tail batch and its size)."""
         N = self.epoch_clips
         lines = [f"ratio {':'.join(map(str, self.ratio))} (period {self.period}), seed {self.seed}, "
                  f"epoch {N} clips ({self.doc['epoch'].get('defined_by', '?')})"]
@@ -187,6 +251,7 @@ class Mix:
                          f"differ from the requested ones by at most {err:.2e}")
         soft = self.doc.get("format_notes") or []
         lines.extend(f"  note: {n}" for n in soft)
+        lines.extend(self.loader_lines(world_size, batch_size))
         return lines
 
 
