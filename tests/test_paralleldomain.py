@@ -20,6 +20,8 @@ from gwdata import geometry
 from gwdata.assembly import ClipOptions
 from gwdata.convert import convert
 from gwdata.sources import dgp
+from gwdata.sources.base import SceneTask
+from gwdata.sources.paralleldomain import ParallelDomainSource
 from gwdata.synth.dgp_writer import (SKY_DEPTH, T_world_egobox, box_origin_motion, camera_from_clip,
                                      write_paralleldomain)
 
@@ -173,6 +175,11 @@ def test_depth_and_points_equal_the_world_at_native_resolution(raw, converted, w
     for name in (A, B, C):
         c = by_scene[name][0]
         t = _t_world(info[name], c["meta"]["frame_tokens"])
+        cam_name = c["meta"]["camera"]
+        raw_depth = {d.stem: os.path.join(info[name]["dir"], d.annotations[dgp.DEPTH])
+                     for smp in dgp.read_scene(info[name]["scene_json"]).samples
+                     for d in [smp.images.get(cam_name)] if d is not None}
+        K_raw = dgp.read_calibration(info[name]["calibration"])[cam_name].K
         for i in (0, 3, 7):
             cam = camera_from_clip(c, i, world)
             _, truth = world.render(cam, float(t[i]))
@@ -189,7 +196,14 @@ def test_depth_and_points_equal_the_world_at_native_resolution(raw, converted, w
             ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
             assert np.abs(p[valid] - ray[valid] * truth[valid][:, None]).max() < 0.02
             assert np.all(p[~valid] == 0)
-    assert SKY_DEPTH > 150
+            # sky: the raw npz holds SKY_DEPTH (1e4 m) there; the clip's depth and points are 0 there
+            x0, y0 = K_raw[0, 2] - c["intrinsics"][i][0, 2], K_raw[1, 2] - c["intrinsics"][i][1, 2]
+            assert x0 == int(x0) and y0 == int(y0)  # native resolution: an integer centring crop
+            raw_d = dgp.read_depth_npz(raw_depth[c["meta"]["frame_tokens"][i]])[int(y0):int(y0) + H,
+                                                                              int(x0):int(x0) + W]
+            sky = raw_d == np.float32(SKY_DEPTH)
+            assert sky.mean() > 0.01 and np.array_equal(sky, ~np.isfinite(truth))
+            assert np.all(d[sky] == 0) and np.all(p[sky] == 0)
 
 
 def test_poses_rel_pose_trajectory_equal_the_truth_at_the_box_origin(raw, converted, world):
@@ -319,3 +333,127 @@ def test_dgp_reader_handles_proto3_json_quirks(raw):
     assert depth.dtype == np.float32 and depth.shape == (120, 160) and depth.max() == np.float32(SKY_DEPTH)
     rgb = gwdata.sources.paralleldomain.ParallelDomainSource.read_image(os.path.join(info[A]["dir"], d0.filename))
     assert rgb.shape == (120, 160, 3) and rgb.dtype == np.uint8
+
+
+# ------------------------------------------------------------------------------------------------- untrusted input
+
+
+def _copy_scene(info, dst, name):
+    """A copy of scene B (cameras yaw-0 and yaw-60) as ``dst/name``: (scene JSON, parsed JSON, calib path, parsed)."""
+    d = os.path.join(str(dst), name)
+    shutil.copytree(info[B]["dir"], d)
+    sj = os.path.join(d, os.path.basename(info[B]["scene_json"]))
+    cal = os.path.join(d, "calibration", os.path.basename(info[B]["calibration"]))
+    return sj, json.load(open(sj)), cal, json.load(open(cal))
+
+
+def _image_datum(scene_json, sensor, k=0):
+    """The k-th image datum (dict) of ``sensor`` in a parsed scene JSON."""
+    return [d for d in scene_json["data"] if d["id"].get("name") == sensor and "image" in d["datum"]][k]
+
+
+def _load(scene_json, cameras=None):
+    task = SceneTask(scene="x", payload={"scene_json": scene_json, "split": ""})
+    return ParallelDomainSource.load_scene(task, {"cameras": cameras})
+
+
+def test_nan_pose_fails_its_scene_naming_the_file_and_the_others_convert(raw, tmp_path):
+    _, info = raw
+    root = tmp_path / "raw"
+    _copy_scene(info, root, "scene_000001")
+    sj, scene, cal, calib = _copy_scene(info, root, "scene_000011")
+    datum = _image_datum(scene, "yaw-0", 3)
+    datum["datum"]["image"]["pose"]["translation"]["x"] = "NaN"  # proto3 JSON writes NaN as a string
+    json.dump(scene, open(sj, "w"))
+    summary = convert("paralleldomain", str(root), tmp_path / "out", ClipOptions(native_res=True),
+                      {"split": None, "cameras": None}, workers=1, progress=False, echo=lambda *_: None)
+    assert summary.scenes == 2 and summary.failed == 1
+    assert sorted(_by_scene(tmp_path / "out")) == ["scene_000001"]
+    (fail,) = map(json.loads, open(tmp_path / "out" / "failures.jsonl"))
+    assert fail["scene"] == "scene_000011" and len(fail["error"].splitlines()) == 1
+    assert fail["error"].startswith(f"{sj}: datum {datum['key']} (sensor yaw-0): bad pose (pose is not finite")
+    # a calibration extrinsic with a NaN (here a bare JSON NaN) names the calibration file and the sensor
+    calib["extrinsics"][calib["names"].index("yaw-60")]["rotation"]["qz"] = float("nan")
+    json.dump(calib, open(cal, "w"))
+    with pytest.raises(gwdata.errors.BadInput) as e:
+        dgp.read_calibration(cal)
+    assert str(e.value).startswith(f"{cal}: sensor yaw-60 extrinsic: bad pose (pose is not finite")
+    with pytest.raises(gwdata.errors.BadInput, match="not a number"):
+        dgp.pose_matrix({"rotation": {"qw": 1.0}, "translation": {"x": "one"}}, "x")
+
+
+def test_one_unusable_camera_skips_only_its_stream(raw, tmp_path):
+    _, info = raw
+    # yaw-60 fisheye: 'all' keeps yaw-0 and notes yaw-60; the default is unaffected; naming yaw-60 skips the scene
+    sj, _, cal, calib = _copy_scene(info, tmp_path, "scene_fisheye")
+    calib["intrinsics"][calib["names"].index("yaw-60")]["fisheye"] = 3
+    json.dump(calib, open(cal, "w"))
+    data = _load(sj, "all")
+    assert list(data.streams) == ["yaw-0"] and len(data.streams["yaw-0"]) == 36
+    assert any(n.startswith("camera skipped:") and cal in n and "yaw-60 uses camera model fisheye=3" in n
+               for n in data.notes)
+    assert list(_load(sj).streams) == ["yaw-0"]
+    with pytest.raises(gwdata.errors.SkipScene, match="fisheye=3"):
+        _load(sj, "yaw-60")
+    # yaw-60 missing from the calibration: 'all' keeps yaw-0; naming it alone is BadInput naming the calibration
+    sj, _, cal, calib = _copy_scene(info, tmp_path, "scene_uncalibrated")
+    k = calib["names"].index("yaw-60")
+    for key in ("names", "intrinsics", "extrinsics"):
+        del calib[key][k]
+    json.dump(calib, open(cal, "w"))
+    data = _load(sj, "all")
+    assert list(data.streams) == ["yaw-0"]
+    assert any(cal in n and "no entry for camera yaw-60" in n for n in data.notes)
+    with pytest.raises(gwdata.errors.BadInput) as e:
+        _load(sj, "yaw-60")
+    assert str(e.value).startswith(f"{cal}: calibration has no entry for camera yaw-60")
+    # yaw-0 fisheye: the default falls back to the most forward usable camera, with a note
+    sj, _, cal, calib = _copy_scene(info, tmp_path, "scene_default_fisheye")
+    calib["intrinsics"][calib["names"].index("yaw-0")]["fisheye"] = 1
+    json.dump(calib, open(cal, "w"))
+    data = _load(sj)
+    assert list(data.streams) == ["yaw-60"]
+    assert any("yaw-0 uses camera model fisheye=1" in n for n in data.notes)
+    assert any("yaw-0 cannot be used: default camera yaw-60" in n for n in data.notes)
+    # no usable camera left: the scene is skipped with the first camera's reason
+    calib["intrinsics"][calib["names"].index("yaw-60")]["fisheye"] = 3
+    json.dump(calib, open(cal, "w"))
+    for cams in (None, "all"):
+        with pytest.raises(gwdata.errors.SkipScene) as e:
+            _load(sj, cams)
+        assert str(e.value) == f"{cal}: camera yaw-0 uses camera model fisheye=1; only pinhole is supported"
+
+
+@pytest.mark.parametrize("where, value, why", [
+    ("filename", "/tmp/rgb/yaw-0/{stem}.png", "is an absolute path"),
+    ("filename", "../../rgb/{stem}.png", "leads out of the scene folder"),
+    ("depth", "depth/../../scene_000001/depth/yaw-0/{stem}.npz", "leads out of the scene folder"),
+    ("calibration_key", "../../calibration/x", "is not a plain file name"),
+])
+def test_stored_paths_must_stay_in_the_scene_folder(raw, tmp_path, where, value, why):
+    _, info = raw
+    sj, scene, _, _ = _copy_scene(info, tmp_path, "scene_paths")
+    image = _image_datum(scene, "yaw-0", 2)["datum"]["image"]
+    good = {"filename": image["filename"], "depth": image["annotations"]["6"],
+            "calibration_key": scene["samples"][0]["calibration_key"]}
+    value = value.format(stem=dgp.stem_of(good["filename"]))  # stems give scene B its timing: keep them
+
+    def store(v):
+        if where == "filename":
+            image["filename"] = v
+        elif where == "depth":
+            image["annotations"]["6"] = v
+        else:
+            scene["samples"][0]["calibration_key"] = v
+        json.dump(scene, open(sj, "w"))
+
+    store(value)
+    with pytest.raises(gwdata.errors.BadInput) as e:
+        _load(sj, "all")
+    assert str(e.value).startswith(f"{sj}: ") and why in str(e.value) and repr(value) in str(e.value)
+    assert len(str(e.value).splitlines()) == 1
+    if where != "calibration_key":  # a stored name that wanders but stays inside the folder is fine
+        store("./x/../" + good[where])
+        f = _load(sj, "all").streams["yaw-0"][2]
+        assert (f.image_path if where == "filename" else f.depth_path) == os.path.join(
+            os.path.dirname(sj), os.path.normpath(good[where]))

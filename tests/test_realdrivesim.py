@@ -154,8 +154,18 @@ def test_depth_equals_the_world_and_sky_is_zero(raw, converted, world):
             assert np.array_equal(valid, np.isfinite(truth) & (truth <= 150.0))
             assert np.abs(d[valid] - truth[valid]).max() <= DEPTH_TOL
             assert (~np.isfinite(truth)).any()  # sky present, written as 1e4 m, stored as 0
+            # the point map is the depth unprojected with the stored K, at hand-picked pixels (corners, centre)
             p = c["points"][i]
-            assert np.abs(p[..., 2] - d).max() == 0
+            Ki = np.asarray(c["intrinsics"][i], np.float64)
+            fx, fy, cx, cy = Ki[0, 0], Ki[1, 1], Ki[0, 2], Ki[1, 2]
+            assert Ki[0, 1] == 0
+            picked = [(v, u) for v in (0, H // 3, H // 2, H - 1) for u in (0, W // 4, W // 2, W - 1)
+                      if d[v, u] > 0]
+            assert len(picked) >= 8
+            for v, u in picked:
+                z = float(d[v, u])
+                expect = [(u - cx) * z / fx, (v - cy) * z / fy, z]
+                assert np.allclose(p[v, u], expect, rtol=1e-5, atol=1e-5), (v, u, p[v, u], expect)
 
 
 def test_poses_and_trajectory_from_the_scene_json(raw, converted, world):

@@ -8,6 +8,8 @@ Serves the ParallelDomain and RealDriveSim sources. Format facts: shared/formats
 - ``calibration/<key>.json`` -> per sensor K, distortion, camera model and T_ego_sensor (sensor -> ego)
   (:func:`read_calibration`).
 - rgb PNG (RGBA, alpha dropped) and depth ``.npz`` key ``data`` (float32 metres, planar z) readers.
+- :class:`DGPSource`: the sources' common base (these readers, discovery run once); :func:`time_order` and
+  :func:`stream_times`: one stream's frame order and times.
 
 proto3-JSON quirks handled throughout: 64-bit integers as strings, string map keys, omitted zero/default fields
 (read with defaults), quaternions read by key (``qw qx qy qz``; q and -q both occur), numbers parsed as float64.
@@ -29,7 +31,7 @@ import numpy as np
 
 from .. import geometry
 from ..errors import BadInput
-from .base import read_bytes
+from .base import Source, read_bytes
 
 DEPTH = "depth"
 
@@ -73,11 +75,12 @@ def _num(d, key, default=0.0) -> float:
         raise ValueError(f"field {key!r} is not a number: {v!r}") from None
 
 
-def pose_matrix(pose, where) -> Optional[np.ndarray]:
+def pose_matrix(pose, where, what="pose") -> Optional[np.ndarray]:
     """A DGP Pose -> T (4, 4) float64, or None when no rotation is stored (an unset pose).
 
     Accepts ``{rotation{qw,qx,qy,qz}, translation{x,y,z}}`` and ``{orientation{w,x,y,z}, position{x,y,z}}``
-    (PD-4D variants), quaternion read by key, omitted fields 0. A present but zero quaternion is BadInput.
+    (PD-4D variants), quaternion read by key, omitted fields 0. A present but zero, non-numeric or non-finite
+    (NaN, inf) value is BadInput naming the file ``where`` and ``what`` (which datum or sensor).
     """
     if not isinstance(pose, dict):
         return None
@@ -90,11 +93,9 @@ def pose_matrix(pose, where) -> Optional[np.ndarray]:
             q = [_num(rot, "qw"), _num(rot, "qx"), _num(rot, "qy"), _num(rot, "qz")]
         else:
             q = [_num(rot, "w"), _num(rot, "x"), _num(rot, "y"), _num(rot, "z")]
-        t = [_num(tr, "x"), _num(tr, "y"), _num(tr, "z")]
-        R = geometry.quat_wxyz_to_matrix(q)
+        return geometry.pose_from_quat_wxyz(q, [_num(tr, "x"), _num(tr, "y"), _num(tr, "z")])
     except ValueError as e:
-        raise BadInput(f"bad pose ({e})", where) from None
-    return geometry.make_se3(R, t)
+        raise BadInput(f"{what}: bad pose ({e})", where) from None
 
 
 _RFC3339 = re.compile(r"^(\d{4})-(\d{2})-(\d{2})[Tt ](\d{2}):(\d{2}):(\d{2})(?:\.(\d+))?"
@@ -267,7 +268,7 @@ def read_scene(path) -> Scene:
                 sample.images[sensor] = ImageDatum(
                     sensor=sensor, key=str(key), filename=str(img.get("filename", "")),
                     width=_int(img.get("width")), height=_int(img.get("height")), annotations=anns,
-                    T_world_sensor=pose_matrix(img.get("pose"), path),
+                    T_world_sensor=pose_matrix(img.get("pose"), path, f"datum {key} (sensor {sensor})"),
                     timestamp_us=parse_rfc3339_us(did.get("timestamp")))
             samples.append(sample)
     except ValueError as e:
@@ -326,7 +327,7 @@ def read_calibration(path) -> dict:
             raise BadInput(f"sensor {name}: {err}", path) from None
         if not np.any(dist[5:]):
             dist = dist[:5]
-        T = pose_matrix(e, path)
+        T = pose_matrix(e, path, f"sensor {name} extrinsic")
         if T is None:
             raise BadInput(f"sensor {name}: extrinsic has no rotation", path)
         out[str(name)] = SensorCalibration(name=str(name), K=K, distortion=dist if np.any(dist) else None,
@@ -337,6 +338,23 @@ def read_calibration(path) -> dict:
 
 # --------------------------------------------------------------------------------------------------------------
 # Timing
+
+
+def time_order(timestamps_us, stems) -> list:
+    """Indices of one stream's frames in time order: by timestamp when every frame has one, else by stem.
+
+    Stem order is numeric (centisecond stems) with any non-numeric stems after, by name; ties between equal
+    timestamps keep stem order. :func:`stream_times` then decides which of the two gives the frame times.
+    """
+    def by_stem(i):
+        t = stem_time_us(stems[i])
+        return (t is None, t or 0, str(stems[i]))
+
+    idx = sorted(range(len(stems)), key=by_stem)
+    ts = list(timestamps_us)
+    if ts and all(t is not None for t in ts):
+        idx.sort(key=lambda i: ts[i])
+    return idx
 
 
 def stream_times(timestamps_us, stems, where):
@@ -439,3 +457,42 @@ def forward_camera(calib: dict, candidates) -> Optional[str]:
         if cos > best_cos + 1e-12:
             best, best_cos = name, cos
     return best
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The DGP sources' common part
+
+
+class DGPSource(Source):
+    """Base of the sources read through this module (ParallelDomain, RealDriveSim).
+
+    Holds the PNG / depth-npz readers and runs the subclass's :meth:`_discover` once per source object (it walks
+    the dataset root); :meth:`list_scenes` and :meth:`startup_notes` share that one listing.
+    """
+
+    def __init__(self, root, options):
+        super().__init__(root, options)
+        self._listing = None
+
+    def _discover(self) -> tuple:
+        """(list of SceneTask, list of startup note lines). Called once; subclasses must implement it."""
+        raise NotImplementedError
+
+    def _listed(self) -> tuple:
+        if self._listing is None:
+            self._listing = self._discover()
+        return self._listing
+
+    def list_scenes(self) -> list:
+        return list(self._listed()[0])
+
+    def startup_notes(self) -> list:
+        return list(self._listed()[1])
+
+    @classmethod
+    def read_image(cls, path) -> np.ndarray:
+        return read_rgb(path)
+
+    @classmethod
+    def read_depth(cls, path) -> np.ndarray:
+        return read_depth_npz(path)

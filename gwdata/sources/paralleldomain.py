@@ -19,18 +19,22 @@ reader (:mod:`gwdata.sources.dgp`). Per camera and sample one :class:`FrameRecor
 The ego origin is the bottom centre of the ego box (``box_bottom_centre``), not the rear axle. Cameras: the
 default is ``yaw-0`` (PD-4D's forward ego camera) when the scene has it, otherwise the calibration camera whose
 optical axis is closest to ego +x; ``--cameras all`` takes every camera with images; sensors with zero
-intrinsics are LiDARs and never become streams.
+intrinsics are LiDARs and never become streams. With the default or ``all``, a camera that cannot be used (no
+calibration entry, a fisheye model) is left out with a scene note, and the scene fails only when no camera is left;
+a camera named in ``--cameras`` that cannot be used fails the scene.
+
+Downloaded files are untrusted: a file name or calibration key in the scene JSON that is absolute or leads out of
+the scene folder fails the scene (BadInput naming the scene JSON); a non-finite pose fails it naming the file and
+the datum or sensor.
 """
 
 from __future__ import annotations
 
 import os
 
-import numpy as np
-
 from ..errors import BadInput, SkipScene
 from . import dgp
-from .base import FrameRecord, SceneData, SceneTask, Source, SourceInfo, fill_motion_from_poses, unknown_signals
+from .base import FrameRecord, SceneData, SceneTask, SourceInfo, fill_motion_from_poses, unknown_signals
 
 PD4D_CAMERAS = tuple(f"camera{i}" for i in range(16)) + ("yaw-60", "yaw-0", "yaw-neg-60")
 DEFAULT_CAMERA = "yaw-0"
@@ -46,21 +50,15 @@ def parse_cameras(value):
     return [c.strip() for c in str(value).split(",") if c.strip()]
 
 
-class ParallelDomainSource(Source):
+class ParallelDomainSource(dgp.DGPSource):
     info = SourceInfo(
         name="paralleldomain", version="1", ego_origin="box_bottom_centre", depth_kind="dense",
         default_camera=DEFAULT_CAMERA, cameras=PD4D_CAMERAS,
         description="ParallelDomain / TRI DGP scene datasets (e.g. ParallelDomain-4D)")
 
-    def __init__(self, root, options):
-        super().__init__(root, options)
-        self._listing = None
-
     # ------------------------------------------------------------------------------------------ parent side
 
     def _discover(self):
-        if self._listing is not None:
-            return self._listing
         root = os.path.abspath(self.root)
         notes = []
         ds = dgp.find_scene_dataset(root)
@@ -95,14 +93,7 @@ class ParallelDomainSource(Source):
             tasks.append(SceneTask(scene=name, payload={"scene_json": path, "split": split}))
         notes.append("paralleldomain: poses from the image datums' sensor->world pose; ego origin = bottom centre "
                      "of the ego box; velocity/acceleration/yaw rate by finite differences, steering unknown")
-        self._listing = (tasks, notes)
-        return self._listing
-
-    def startup_notes(self) -> list:
-        return list(self._discover()[1])
-
-    def list_scenes(self) -> list:
-        return list(self._discover()[0])
+        return tasks, notes
 
     # ------------------------------------------------------------------------------------------ worker side
 
@@ -117,23 +108,19 @@ class ParallelDomainSource(Source):
 
         def calibration(key):
             if key not in calib_cache:
+                if "/" in key or "\\" in key:
+                    raise BadInput(f"calibration_key {key!r} is not a plain file name; refused", path)
                 p = os.path.join(scene_dir, "calibration", f"{key}.json")
                 calib_cache[key] = (p, dgp.read_calibration(p))
             return calib_cache[key]
 
         if not scene.samples:
             raise SkipScene(f"scene {task.scene} has no samples", path)
-        first_calib_path, first_calib = calibration(scene.samples[0].calibration_key)
-        with_images = scene.sensors()
-        cameras = _choose_cameras(parse_cameras(options.get("cameras")), with_images, first_calib,
-                                  first_calib_path, path)
-        notes = []
-        if options.get("cameras") in (None, "") and cameras != [DEFAULT_CAMERA]:
-            notes.append(f"no {DEFAULT_CAMERA} camera: default camera {cameras[0]} (optical axis closest to ego +x)")
+        cameras, notes = _choose_cameras(parse_cameras(options.get("cameras")), scene, calibration, path)
         streams = {}
         time_source = "timestamp"
         for cam in cameras:
-            frames, src, cam_notes = _camera_stream(task.scene, scene, scene_dir, cam, calibration, path)
+            frames, src, cam_notes = _camera_stream(scene, scene_dir, cam, calibration, path)
             notes.extend(cam_notes)
             if frames:
                 streams[cam] = frames
@@ -143,71 +130,83 @@ class ParallelDomainSource(Source):
         return SceneData(scene=task.scene, streams=streams, split=task.payload.get("split", ""),
                          time_source=time_source, notes=notes)
 
-    @classmethod
-    def read_image(cls, path) -> np.ndarray:
-        return dgp.read_rgb(path)
 
-    @classmethod
-    def read_depth(cls, path) -> np.ndarray:
-        return dgp.read_depth_npz(path)
-
-
-def _choose_cameras(want, with_images, calib, calib_path, scene_path) -> list:
-    """Stream cameras: the default (yaw-0, else the most forward calibrated camera), 'all', or the named ones.
-
-    A camera with images but no calibration entry is BadInput naming the calibration file.
-    """
-    def check(name):
-        if name not in calib:
-            raise BadInput(f"calibration has no entry for camera {name} (has: {', '.join(calib)})", calib_path)
-        return not calib[name].is_lidar
-
-    if want is None:
-        if DEFAULT_CAMERA in with_images:
-            check(DEFAULT_CAMERA)
-            return [DEFAULT_CAMERA]
-        best = dgp.forward_camera(calib, [n for n in with_images if check(n)])
-        if best is None:
-            raise SkipScene("scene has no camera images", scene_path)
-        return [best]
-    if want == "all":
-        cams = [n for n in with_images if check(n)]
-        if not cams:
-            raise SkipScene("scene has no camera images", scene_path)
-        return cams
-    out = []
-    for name in want:
-        if name not in with_images:
-            continue
-        if not check(name):
-            raise SkipScene(f"{name} has zero intrinsics (a lidar), not a camera", calib_path)
-        out.append(name)
-    if not out:
-        raise SkipScene(f"scene has no images of camera(s) {', '.join(want)} (has: {', '.join(with_images)})",
-                        scene_path)
-    return out
-
-
-def _camera_stream(scene_name, scene, scene_dir, cam, calibration, scene_path):
-    """FrameRecords of one camera in time order, its time source and notes."""
-    rows = []
+def _camera_check(cam, scene, calibration):
+    """(calibration entry at the camera's first image, None) when every sample holding an image of ``cam`` has a
+    pinhole entry for it; else (None, the error naming that sample's calibration file)."""
+    first = None
     for s in scene.samples:
-        datum = s.images.get(cam)
-        if datum is None:
+        if cam not in s.images:
             continue
         calib_path, calib = calibration(s.calibration_key)
         c = calib.get(cam)
         if c is None:
-            raise BadInput(f"calibration has no entry for camera {cam} (has: {', '.join(calib)})", calib_path)
+            return None, BadInput(f"calibration has no entry for camera {cam} (has: {', '.join(calib)})", calib_path)
+        if c.is_lidar:
+            return None, SkipScene(f"{cam} has zero intrinsics (a lidar), not a camera", calib_path)
         if c.camera_model not in SUPPORTED_MODELS:
-            raise SkipScene(f"camera {cam} uses camera model fisheye={c.camera_model}; only pinhole is supported",
-                            calib_path)
-        rows.append((s, datum, c))
+            return None, SkipScene(f"camera {cam} uses camera model fisheye={c.camera_model}; only pinhole is "
+                                   "supported", calib_path)
+        first = first or c
+    return first, None
+
+
+def _choose_cameras(want, scene, calibration, scene_path):
+    """(stream cameras, notes): the default (yaw-0, else the most forward usable camera), 'all', or the named ones.
+
+    Sensors with zero intrinsics in the first sample's calibration are LiDARs and never streams. With the default
+    or 'all', a camera that cannot be used (no calibration entry, unsupported model) is skipped with a note; the
+    scene fails with the first such error only when no camera is left. A named camera that cannot be used fails
+    the scene (BadInput naming the calibration file when it has no entry there).
+    """
+    with_images = scene.sensors()
+    first = calibration(scene.samples[0].calibration_key)[1]
+    if want is not None and want != "all":
+        out = []
+        for name in want:
+            if name not in with_images:
+                continue
+            err = _camera_check(name, scene, calibration)[1]
+            if err is not None:
+                raise err
+            out.append(name)
+        if not out:
+            raise SkipScene(f"scene has no images of camera(s) {', '.join(want)} (has: {', '.join(with_images)})",
+                            scene_path)
+        return out, []
+    candidates = [n for n in with_images if not (n in first and first[n].is_lidar)]
+    if want is None and DEFAULT_CAMERA in candidates:  # tried first; the others only when it cannot be used
+        candidates = [DEFAULT_CAMERA] + [n for n in candidates if n != DEFAULT_CAMERA]
+    usable, errors = {}, []
+    for n in candidates:
+        entry, err = _camera_check(n, scene, calibration)
+        if err is not None:
+            errors.append(err)
+            continue
+        usable[n] = entry
+        if want is None and n == DEFAULT_CAMERA:
+            break
+    if not usable:
+        if errors:
+            raise errors[0]
+        raise SkipScene("scene has no camera images", scene_path)
+    notes = [f"camera skipped: {e}" for e in errors]
+    if want == "all" or DEFAULT_CAMERA in usable:
+        return list(usable), notes
+    best = dgp.forward_camera(usable, list(usable)) or next(iter(usable))
+    why = f"{DEFAULT_CAMERA} cannot be used" if DEFAULT_CAMERA in with_images else f"no {DEFAULT_CAMERA} camera"
+    notes.append(f"{why}: default camera {best} (optical axis closest to ego +x)")
+    return [best], notes
+
+
+def _camera_stream(scene, scene_dir, cam, calibration, scene_path):
+    """FrameRecords of one camera (checked by :func:`_camera_check`) in time order, its time source and notes."""
+    rows = [(s, s.images[cam], calibration(s.calibration_key)[1][cam]) for s in scene.samples if cam in s.images]
     if not rows:
         return [], "timestamp", [f"{cam}: no images"]
     stems = [d.stem for _, d, _ in rows]
     stamps = [s.timestamp_us if s.timestamp_us is not None else d.timestamp_us for s, d, _ in rows]
-    order = _time_order(stamps, stems)
+    order = dgp.time_order(stamps, stems)
     rows = [rows[i] for i in order]
     stems = [stems[i] for i in order]
     stamps = [stamps[i] for i in order]
@@ -215,9 +214,9 @@ def _camera_stream(scene_name, scene, scene_dir, cam, calibration, scene_path):
     notes = [f"{cam}: {note}"] if note else []
     frames, no_depth, no_pose = [], 0, 0
     for (s, d, c), t, stem in zip(rows, times, stems):
-        image_path = _resolve(scene_dir, d.filename, os.path.join("rgb", cam, f"{stem}.png"))
+        image_path = _resolve(scene_dir, d.filename, os.path.join("rgb", cam, f"{stem}.png"), scene_path)
         rel_depth = d.annotations.get(dgp.DEPTH)
-        depth_path = _resolve(scene_dir, rel_depth, os.path.join("depth", cam, f"{stem}.npz"))
+        depth_path = _resolve(scene_dir, rel_depth, os.path.join("depth", cam, f"{stem}.npz"), scene_path)
         no_depth += not os.path.exists(depth_path)
         T_world_ego = dgp.ego_pose(d.T_world_sensor, c.T_ego_sensor)
         no_pose += T_world_ego is None
@@ -236,23 +235,26 @@ def _camera_stream(scene_name, scene, scene_dir, cam, calibration, scene_path):
     return frames, time_source, notes
 
 
-def _time_order(stamps, stems) -> list:
-    """Frame order: by timestamp when every frame has one, else by numeric stem, else as listed."""
-    idx = list(range(len(stems)))
-    if all(t is not None for t in stamps):
-        return sorted(idx, key=lambda i: stamps[i])
-    if all(dgp.stem_time_us(s) is not None for s in stems):
-        return sorted(idx, key=lambda i: int(stems[i]))
-    return idx
+def _inside(scene_dir, rel, scene_path) -> str:
+    """``rel`` (a file name stored in the scene JSON) joined to the scene folder; BadInput naming the scene JSON when
+    it is absolute or leads out of the folder (downloaded files are untrusted)."""
+    if os.path.isabs(rel):
+        raise BadInput(f"stored file name {rel!r} is an absolute path; refused (files must lie in the scene folder)",
+                       scene_path)
+    base = os.path.normpath(scene_dir)
+    p = os.path.normpath(os.path.join(base, rel))
+    if os.path.commonpath([base, p]) != base:
+        raise BadInput(f"stored file name {rel!r} leads out of the scene folder; refused", scene_path)
+    return p
 
 
-def _resolve(scene_dir, stored, fallback) -> str:
-    """A file path: the stored relative path first, the folder convention when that does not exist."""
-    if stored:
-        p = os.path.normpath(os.path.join(scene_dir, stored))
-        if os.path.exists(p):
-            return p
-    fb = os.path.normpath(os.path.join(scene_dir, fallback))
-    if os.path.exists(fb) or not stored:
+def _resolve(scene_dir, stored, fallback, scene_path) -> str:
+    """A file path in the scene folder: the stored relative path first, the folder convention when that does not
+    exist (see :func:`_inside` for refused names)."""
+    p = _inside(scene_dir, stored, scene_path) if stored else None
+    if p is not None and os.path.exists(p):
+        return p
+    fb = _inside(scene_dir, fallback, scene_path)
+    if os.path.exists(fb) or p is None:
         return fb
-    return os.path.normpath(os.path.join(scene_dir, stored))
+    return p

@@ -27,11 +27,9 @@ from __future__ import annotations
 import os
 import re
 
-import numpy as np
-
 from ..errors import BadInput, SkipScene
 from . import dgp
-from .base import FrameRecord, SceneData, SceneTask, Source, SourceInfo, fill_motion_from_poses, unknown_signals
+from .base import FrameRecord, SceneData, SceneTask, SourceInfo, fill_motion_from_poses, unknown_signals
 
 CAMERA = "CS_FRONT"
 SCENE_DIR = re.compile(r"^scene_\d{6}$")
@@ -106,19 +104,13 @@ def _shared_calibration(shared: dict, batch: str) -> list:
     return []
 
 
-class RealDriveSimSource(Source):
+class RealDriveSimSource(dgp.DGPSource):
     info = SourceInfo(
         name="realdrivesim", version="1", ego_origin="box_bottom_centre", depth_kind="dense",
         default_camera=CAMERA, cameras=(CAMERA,),
         description="RealDriveSim (Parallel Domain, front camera CS_FRONT, dense depth)")
 
-    def __init__(self, root, options):
-        super().__init__(root, options)
-        self._listing = None
-
     def _discover(self):
-        if self._listing is not None:
-            return self._listing
         cams = self.options.get("cameras")
         if cams not in (None, "", "all") and [c.strip() for c in str(cams).split(",")] != [CAMERA]:
             raise BadInput(f"RealDriveSim has only the camera {CAMERA}, not {cams!r}")
@@ -166,14 +158,7 @@ class RealDriveSimSource(Source):
         missing_depth = sum(1 for t in tasks if t.payload["depth"] is None)
         if missing_depth:
             notes.append(f"realdrivesim: {missing_depth} scenes have no depth folder and will be skipped")
-        self._listing = (tasks, notes)
-        return self._listing
-
-    def startup_notes(self) -> list:
-        return list(self._discover()[1])
-
-    def list_scenes(self) -> list:
-        return list(self._discover()[0])
+        return tasks, notes
 
     # ------------------------------------------------------------------------------------------ worker side
 
@@ -204,11 +189,9 @@ class RealDriveSimSource(Source):
             notes.extend(json_notes)
         else:
             notes.append("no DGP scene JSON: poses, trajectory and ego status unavailable")
-        stems = sorted(rgb, key=lambda s: (dgp.stem_time_us(s) is None, dgp.stem_time_us(s) or 0, s))
+        names = sorted(rgb)
+        stems = [names[i] for i in dgp.time_order([stamps.get(s) for s in names], names)]
         ts = [stamps.get(s) for s in stems]
-        if ts and all(t is not None for t in ts):
-            stems = [s for _, s in sorted(zip(ts, stems))]
-            ts = [stamps[s] for s in stems]
         times, time_source, note = dgp.stream_times(ts if p["scene_json"] else [], stems,
                                                     p["scene_json"] or p["rgb"])
         if note:
@@ -230,14 +213,6 @@ class RealDriveSimSource(Source):
         fill_motion_from_poses(frames)
         return SceneData(scene=task.scene, streams={CAMERA: frames}, split=p.get("batch") or "",
                          time_source=time_source, notes=notes)
-
-    @classmethod
-    def read_image(cls, path) -> np.ndarray:
-        return dgp.read_rgb(path)
-
-    @classmethod
-    def read_depth(cls, path) -> np.ndarray:
-        return dgp.read_depth_npz(path)
 
 
 def _stems(folder, ext) -> dict:
