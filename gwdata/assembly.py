@@ -22,7 +22,6 @@ from . import geometry, imaging
 from .errors import BadInput
 
 TRAJ_STEP_S = 0.5      # NAVSIM: 8 poses at 0.5 s
-TRAJ_TOLERANCE_S = 0.1  # a future pose may be this far off its 0.5 s slot (format sheet's gap rule)
 STEP_TOLERANCE = 0.2    # consecutive clip frames are less than 20 % off the step apart
 
 
@@ -64,29 +63,33 @@ def options_hash(clip_options: ClipOptions, source_options: dict, source_name: s
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def next_at_step(t_us: np.ndarray, i: int, step_s: float):
+    """Index of the frame after frame ``i`` spaced nearest to ``step_s`` among those less than
+    ``STEP_TOLERANCE`` x step off it (0.1 s at 0.5 s, the format sheets' gap rule), or None (a gap)."""
+    step = int(round(step_s * 1e6))
+    tol = int(round(STEP_TOLERANCE * step))
+    lo = np.searchsorted(t_us, t_us[i] + step - tol, side="right")  # strictly within the tolerance
+    hi = np.searchsorted(t_us, t_us[i] + step + tol, side="left")
+    if lo >= hi:
+        return None
+    cand = np.arange(lo, hi)
+    return int(cand[np.argmin(np.abs(t_us[cand] - t_us[i] - step))])
+
+
 def select_frames(timestamps_us, step_s: float) -> list:
     """Split a stream into segments of frames spaced ``step_s`` apart, chosen from the timestamps.
 
-    From each chosen frame the next is the one whose spacing is nearest to the step among those spaced less than
-    ``STEP_TOLERANCE`` x step off it (0.1 s at 0.5 s, the format sheets' gap rule); none there ends the segment, so
-    clips never span a gap (in particular none larger than 1.5 x step). Returns lists of stream indices.
+    Each next frame is :func:`next_at_step` of the last; none ends the segment, so clips never span a gap (in
+    particular none larger than 1.5 x step). Returns lists of stream indices.
     """
     t = np.asarray(timestamps_us, dtype=np.int64)
     if t.size and np.any(np.diff(t) <= 0):
         raise BadInput("frame timestamps are not strictly increasing")
-    step = int(round(step_s * 1e6))
     segments, i = [], 0
     while i < len(t):
         seg = [i]
-        while True:
-            last = seg[-1]
-            tol = int(round(STEP_TOLERANCE * step))
-            lo = np.searchsorted(t, t[last] + step - tol, side="right")  # strictly within the tolerance
-            hi = np.searchsorted(t, t[last] + step + tol, side="left")
-            if lo >= hi:
-                break
-            cand = np.arange(lo, hi)
-            seg.append(int(cand[np.argmin(np.abs(t[cand] - t[last] - step))]))
+        while (j := next_at_step(t, seg[-1], step_s)) is not None:
+            seg.append(j)
         segments.append(seg)
         i = seg[-1] + 1
     return segments
@@ -97,6 +100,7 @@ class FrameProduct:
     jpeg: Optional[bytes]
     depth_png: Optional[bytes]
     K_out: np.ndarray
+    out_hw: tuple
     missing: list  # human-readable reasons for unavailable items
 
 
@@ -169,7 +173,7 @@ class StreamAssembler:
             jpeg = clipfmt.encode_jpeg(out)
         depth = self._depth(f, plan, hw, missing)
         prod = FrameProduct(jpeg, clipfmt.encode_depth_png(depth) if depth is not None else None, plan.K_out,
-                            missing)
+                            tuple(plan.out_hw), missing)
         self._cache[j] = prod
         self.frames_processed += 1
         return prod
@@ -206,6 +210,10 @@ class StreamAssembler:
             if not os.path.exists(ref.path):
                 missing.append(f"point cloud {ref.path} missing")
                 return None
+            # sources reject NaN poses; this guard keeps a bad one from silently emptying a depth map
+            if any(T is not None and not np.all(np.isfinite(T)) for T in (ref.T_world_ego, f.T_world_ego)):
+                missing.append(f"point cloud {ref.path}: ego pose not finite")
+                return None
             pts = self.src.read_points(ref.path)
             if ref.T_world_ego is not None and T_world_cam is not None:
                 # time-aware chain: sensor -> ego(t_lidar) -> world -> ego(t_cam) -> camera
@@ -224,18 +232,14 @@ class StreamAssembler:
             self._pose_valid[j] = T is not None and geometry.is_finite_pose(T)
         return self._pose_valid[j]
 
-    def _find_at(self, t_us: int) -> Optional[int]:
-        k = int(np.searchsorted(self._times, t_us))
-        best = None
-        for c in (k - 1, k):
-            if 0 <= c < len(self._times) and abs(int(self._times[c]) - t_us) <= TRAJ_TOLERANCE_S * 1e6:
-                if best is None or abs(int(self._times[c]) - t_us) < abs(int(self._times[best]) - t_us):
-                    best = c
-        return best
-
     def _future_slots(self, c: int, count: int) -> list:
-        t0 = int(self._times[c])
-        return [self._find_at(t0 + int(round(TRAJ_STEP_S * 1e6 * k))) for k in range(1, count + 1)]
+        """The next ``count`` frames after ``c`` at 0.5 s steps (e.g. nuScenes' next 8 keyframes), each chosen
+        from the previous one like clip frames; slots after a gap are None."""
+        slots, last = [], c
+        for _ in range(count):
+            last = None if last is None else next_at_step(self._times, last, TRAJ_STEP_S)
+            slots.append(last)
+        return slots
 
     def _trajectory(self, c: int):
         slots = self._future_slots(c, clipfmt.TRAJECTORY_POSES)
@@ -249,10 +253,15 @@ class StreamAssembler:
         if cur.agents is None or not self._pose_ok(c):
             return None
         slots = [c] + self._future_slots(c, clipfmt.TRAJECTORY_POSES)
-        ids = []
+        ids, category = [], {}
         for s in slots:
             if s is not None and self.frames[s].agents is not None:
-                ids.extend(t for t in self.frames[s].agents.track_ids if t not in ids)
+                a = self.frames[s].agents
+                cats = a.categories or ["unknown"] * len(a.track_ids)
+                for t, cat in zip(a.track_ids, cats):
+                    if t not in category:
+                        ids.append(t)
+                        category[t] = cat
         col = {t: k for k, t in enumerate(ids)}
         P1 = len(slots)
         boxes = np.zeros((P1, len(ids), 7), np.float64)
@@ -271,7 +280,8 @@ class StreamAssembler:
             boxes[p, k, 3:6] = b[:, 3:6]
             boxes[p, k, 6] = geometry.wrap_angle(b[:, 6] - yaw_cur)
             valid[p, k] = True
-        return {"boxes": boxes.astype(np.float32), "valid": valid, "track_ids": np.array(ids, dtype=str)}
+        return {"boxes": boxes.astype(np.float32), "valid": valid, "track_ids": np.array(ids, dtype=str),
+                "categories": np.array([category[t] for t in ids], dtype=str)}
 
     def _ego_status(self, c: int, trajectory):
         s = self.frames[c].signals
@@ -328,7 +338,10 @@ class StreamAssembler:
         T_ego_cam = np.stack([np.asarray(f.T_ego_cam, np.float64) for f in frames])
         rel = geometry.relative_poses(T_world_ego @ T_ego_cam)
         K_out = np.stack([p.K_out for p in prods])
-        hw = self._plan[1].out_hw
+        hw = prods[0].out_hw
+        if any(p.out_hw != hw for p in prods):
+            raise BadInput(f"{self.scene}/{self.camera}: frames of one clip have different output sizes "
+                           f"{sorted({p.out_hw for p in prods})} (native size or intrinsics change mid-stream)")
         pose_enc = np.full((F, 9), np.nan)
         ok_rel = np.isfinite(rel).all(axis=(1, 2))
         if ok_rel.any():

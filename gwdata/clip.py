@@ -32,7 +32,8 @@ CLIP_KEYS = ("meta", "images", "depth", "points", "intrinsics", "T_ego_cam", "re
              "T_cur_ego", "trajectory", "ego_status", "ego_status_valid", "agents")
 PER_FRAME_FIELDS = ("images", "depth", "points")
 GEOM_ARRAYS = ("intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory", "ego_status",
-               "ego_status_valid", "agents_boxes", "agents_valid", "agents_track_ids")
+               "ego_status_valid", "agents_boxes", "agents_valid", "agents_track_ids", "agents_categories")
+AGENT_CATEGORIES = ("vehicle", "pedestrian", "cyclist", "unknown")
 EGO_STATUS_NAMES = ("vx", "vy", "ax", "ay", "steering", "yaw_rate", "cmd_left", "cmd_straight", "cmd_right",
                     "cmd_unknown")
 TRAJECTORY_POSES = 8
@@ -170,6 +171,11 @@ def assemble_members(meta: dict, arrays: dict, jpegs: list, depth_pngs: list) ->
     geom["agents_boxes"] = _check("agents.boxes", agents["boxes"], (TRAJECTORY_POSES + 1, n, 7), np.float32)
     geom["agents_valid"] = _check("agents.valid", agents["valid"], (TRAJECTORY_POSES + 1, n), bool)
     geom["agents_track_ids"] = np.asarray(agents["track_ids"], dtype=str).reshape(n)
+    cats = np.asarray(agents.get("categories", ["unknown"] * n), dtype=str).reshape(n)
+    bad = sorted(set(cats) - set(AGENT_CATEGORIES))
+    if bad:
+        raise ValueError(f"agent categories {bad} not in {AGENT_CATEGORIES}")
+    geom["agents_categories"] = cats
     members = {"meta.json": json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False).encode(),
                "geom.npz": encode_npz(geom)}
     for i in range(F):
@@ -184,7 +190,7 @@ def assemble_members(meta: dict, arrays: dict, jpegs: list, depth_pngs: list) ->
 def empty_agents() -> dict:
     return {"boxes": np.zeros((TRAJECTORY_POSES + 1, 0, 7), np.float32),
             "valid": np.zeros((TRAJECTORY_POSES + 1, 0), bool),
-            "track_ids": np.zeros((0,), dtype="<U1")}
+            "track_ids": np.zeros((0,), dtype="<U1"), "categories": np.zeros((0,), dtype="<U1")}
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -216,19 +222,30 @@ def normalize_fields(fields) -> tuple:
     return tuple(k for k in CLIP_KEYS if k in fields or k == "meta")
 
 
-def members_needed(fields) -> set:
-    """Member-name patterns a decode of ``fields`` touches ('meta.json', 'geom.npz', 'img', 'depth')."""
-    need = {"meta.json"}
-    for f in fields:
-        if f == "images":
-            need.add("img")
-        elif f in ("depth", "points"):
-            need.add("depth")
-            if f == "points":
-                need.add("geom.npz")
-        elif f != "meta":
-            need.add("geom.npz")
-    return need
+def needs_geom(fields) -> bool:
+    """Whether decoding ``fields`` reads geom.npz (everything but meta, images and depth; points need K)."""
+    return any(f not in ("meta", "images", "depth") for f in fields)
+
+
+def member_filter(fields, frames, meta_or_counts):
+    """A predicate on member names: True for the members a decode of ``fields``/``frames`` reads.
+
+    ``meta_or_counts`` is a clip meta or {"n_obs": .., "n_fut": ..}; frame selections follow
+    :func:`frame_selection`, so e.g. observed-only images never read the future JPEGs.
+    """
+    fields = normalize_fields(fields)
+    frames = frames or {}
+    want = {"meta.json"}
+    if needs_geom(fields):
+        want.add("geom.npz")
+    if "images" in fields:
+        want.update(image_member(i) for i in frame_selection(frames.get("images"), meta_or_counts))
+    depth_frames = set()
+    for f in ("depth", "points"):
+        if f in fields:
+            depth_frames.update(frame_selection(frames.get(f), meta_or_counts))
+    want.update(depth_member(i) for i in depth_frames)
+    return want.__contains__
 
 
 def decode_clip(members: dict, fields=None, frames=None) -> dict:
@@ -245,14 +262,14 @@ def decode_clip(members: dict, fields=None, frames=None) -> dict:
     meta = json.loads(members["meta.json"])
     out = {"meta": meta}
     H, W = meta["image_hw"]
-    geom = decode_npz(members["geom.npz"]) if any(f not in ("meta", "images", "depth") for f in fields) else None
+    geom = decode_npz(members["geom.npz"]) if needs_geom(fields) else None
     for name in ("intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory", "ego_status",
                  "ego_status_valid"):
         if name in fields:
             out[name] = geom[name]
     if "agents" in fields:
         out["agents"] = {"boxes": geom["agents_boxes"], "valid": geom["agents_valid"],
-                         "track_ids": geom["agents_track_ids"]}
+                         "track_ids": geom["agents_track_ids"], "categories": geom["agents_categories"]}
     if "images" in fields:
         sel = frame_selection(frames.get("images"), meta)
         imgs = np.zeros((len(sel), H, W, 3), np.uint8)

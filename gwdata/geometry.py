@@ -120,6 +120,21 @@ def make_se3(R, t) -> np.ndarray:
     return T
 
 
+def pose_from_quat_wxyz(q_wxyz, t) -> np.ndarray:
+    """T (4, 4) float64 from a [w, x, y, z] quaternion and a translation (3,): the one place sources build poses.
+
+    Raises ValueError when the values are not 4 + 3 finite numbers or the quaternion is (near) zero, so a NaN
+    pose becomes a clear error at the source boundary instead of silently emptying depth maps downstream.
+    """
+    q = np.asarray(q_wxyz, dtype=np.float64).reshape(-1)
+    t = np.asarray(t, dtype=np.float64).reshape(-1)
+    if q.shape != (4,) or t.shape != (3,):
+        raise ValueError(f"a pose needs 4 quaternion and 3 translation values, got {q.size} and {t.size}")
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
+        raise ValueError(f"pose is not finite (rotation {q.tolist()}, translation {t.tolist()})")
+    return make_se3(quat_wxyz_to_matrix(q), t)
+
+
 def invert_se3(T) -> np.ndarray:
     """Inverse of rigid transform(s) T (..., 4, 4): inv(T_a_b) = T_b_a, computed as [R^T | -R^T t]."""
     T = np.asarray(T, dtype=np.float64)

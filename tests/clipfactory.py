@@ -48,7 +48,8 @@ def make_clip(key="c0", source="toy", split="train", scene="s0", hw=(28, 42), n_
         "ego_status": np.array([5, 0, 0.1, 0, np.nan, 0.01, 0, 1, 0, 0], np.float32),
         "ego_status_valid": np.array([1, 1, 1, 1, 0, 1, 1, 1, 1, 1], bool),
         "agents": {"boxes": boxes, "valid": np.ones((9, n_agents), bool),
-                   "track_ids": np.array([f"trk{j}" for j in range(n_agents)])},
+                   "track_ids": np.array([f"trk{j}" for j in range(n_agents)]),
+                   "categories": np.array(["vehicle", "pedestrian", "cyclist"] * n_agents)[:n_agents]},
     }
 
 

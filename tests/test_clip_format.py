@@ -33,6 +33,7 @@ def test_round_trip_every_key():
     np.testing.assert_array_equal(d["agents"]["boxes"], c["agents"]["boxes"])
     np.testing.assert_array_equal(d["agents"]["valid"], c["agents"]["valid"])
     assert list(d["agents"]["track_ids"]) == list(c["agents"]["track_ids"])
+    assert list(d["agents"]["categories"]) == list(c["agents"]["categories"])
     # depth: 1/256 m quantisation, zeros stay zeros
     err = np.abs(d["depth"] - c["depth"])
     assert err.max() <= clipfmt.DEPTH_TOLERANCE_M + 1e-6
@@ -110,8 +111,13 @@ def test_open_dataset_random_access_fields_frames(tmp_path):
     obs = gwdata.open_dataset(tmp_path, fields=["images", "depth"], frames={"images": "obs", "depth": [7, 0]})
     c = obs[1]
     assert c["images"].shape[0] == 4 and c["depth"].shape[0] == 2
-    assert set(obs.read_members(1)) == {"meta.json"} | {f"f{i}.jpg" for i in range(8)} | \
-        {f"f{i}.depth.png" for i in range(8)}
+    # only the selected frames' members are read from disk: observed images, depth of frames 7 and 0
+    assert set(obs.read_members(1)) == {"meta.json"} | {f"f{i}.jpg" for i in range(4)} | \
+        {"f7.depth.png", "f0.depth.png"}
+    np.testing.assert_array_equal(c["depth"], gwdata.open_dataset(tmp_path)[1]["depth"][[7, 0]])
+    geo = gwdata.open_dataset(tmp_path, fields=["rel_pose", "points"], frames={"points": "fut"})
+    assert set(geo.read_members(1)) == {"meta.json", "geom.npz"} | {f"f{i}.depth.png" for i in range(4, 8)}
+    assert geo[1]["points"].shape[0] == 4
     with pytest.raises(ValueError):
         gwdata.open_dataset(tmp_path, fields=["nope"])
 
@@ -137,3 +143,19 @@ def test_index_columns(tmp_path):
     assert all(row["image_available"]) and row["trajectory_available"]
     meta = json.loads(ds.read_members(1)["meta.json"])
     assert meta["timestamps_us"] == row["timestamps_us"]
+
+
+def test_corrupt_member_names_shard_and_clip(tmp_path):
+    from gwdata.errors import GwdataError
+
+    write_toy_dataset(tmp_path, n_clips=2, max_clips=2)
+    ds = gwdata.open_dataset(tmp_path)
+    row = ds.index.slice(1, 1).to_pylist()[0]
+    j = row["member_names"].index("f2.jpg")
+    shard = tmp_path / row["shard"]
+    data = bytearray(shard.read_bytes())
+    off = row["member_offsets"][j]
+    data[off:off + 64] = b"\0" * 64  # destroy the JPEG header
+    shard.write_bytes(bytes(data))
+    with pytest.raises(GwdataError, match=r"toy-train-000000\.tar: clip toy_00001 cannot be decoded"):
+        gwdata.open_dataset(tmp_path)[1]

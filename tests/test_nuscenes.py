@@ -459,10 +459,18 @@ def test_table_problems_detected_in_parent(raw, tmp_path):
     def orphan(rs):
         next(r for r in rs if r["sample_token"] == s4)["instance_token"] = "0" * 32
     _rewrite(bad / VERSION / "sample_annotation.json", orphan)
+    cam = sc["scene-0001"]["samples"][1]["data"]["CAM_FRONT"]
+
+    def nan_pose(rs):
+        next(r for r in rs if r["token"] == cam)["translation"][0] = float("nan")
+    _rewrite(bad / VERSION / "ego_pose.json", nan_pose)
     tasks = {t.scene: t for t in NuScenesSource(str(bad), dict(SRC_OPTS)).list_scenes()}
     assert "ego_pose" in tasks["scene-0003"].payload["error"] and tok in tasks["scene-0003"].payload["error"]
     assert "instance" in tasks["scene-0004"].payload["error"]
-    assert "error" not in tasks["scene-0001"].payload
+    # a NaN pose is a clear error naming the table and record, not an empty depth map flagged available
+    assert "ego_pose.json" in tasks["scene-0001"].payload["error"] and cam in tasks["scene-0001"].payload["error"]
+    assert "not finite" in tasks["scene-0001"].payload["error"]
+    assert "error" not in tasks["scene-0002"].payload
     with pytest.raises(BadInput, match="ego_pose"):
         NuScenesSource.load_scene(tasks["scene-0003"], dict(SRC_OPTS))
 

@@ -543,3 +543,16 @@ def test_split_and_camera_options(raw, raw_all, tmp_path):
     assert osrc.parse_cameras("cam_b0, CAM_F0") == ["CAM_B0", "CAM_F0"]
     with pytest.raises(GwdataError, match="unknown OpenScene camera"):
         osrc.parse_cameras("CAM_FRONT")
+
+
+def test_agents_keep_road_users_only():
+    """anns also box traffic cones, barriers and signs; agents are road users, with a category each."""
+    from gwdata.sources.openscene import _agents
+
+    frame = {"anns": {"gt_boxes": np.arange(28, dtype=np.float64).reshape(4, 7),
+                      "gt_names": np.array(["vehicle", "traffic_cone", "bicycle", "pedestrian"]),
+                      "track_tokens": ["a", "b", "c", "d"]}}
+    notes = []
+    out = _agents(frame, np.eye(4), notes, "log/frame")
+    assert out.track_ids == ["a", "c", "d"] and out.categories == ["vehicle", "cyclist", "pedestrian"]
+    np.testing.assert_array_equal(out.boxes_world[:, :6], frame["anns"]["gt_boxes"][[0, 2, 3], :6])

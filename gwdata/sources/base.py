@@ -47,7 +47,9 @@ class LidarRef:
 class AgentBoxes:
     """Boxes of other road users at one frame, in world coordinates.
 
-    boxes_world: (N, 7) float64 [x, y, z (box centre), length, width, height, yaw]; track_ids: N stable ids.
+    boxes_world: (N, 7) float64 [x, y, z (box centre), length, width, height, yaw]; track_ids: N stable ids;
+    categories: N of gwdata.clip.AGENT_CATEGORIES ('vehicle', 'pedestrian', 'cyclist'; empty = 'unknown').
+    Sources keep road users only (no cones, barriers or props).
     """
     track_ids: list
     boxes_world: np.ndarray

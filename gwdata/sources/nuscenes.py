@@ -37,7 +37,6 @@ the other scenes convert.
 from __future__ import annotations
 
 import gc
-import math
 import os
 from pathlib import Path
 
@@ -78,11 +77,7 @@ def pose_matrix(record) -> np.ndarray:
 
     Quaternions are [w, x, y, z] in every nuScenes table.
     """
-    q = record["rotation"]
-    t = record["translation"]
-    if len(q) != 4 or len(t) != 3:
-        raise ValueError(f"rotation needs 4 and translation 3 values, got {len(q)} and {len(t)}")
-    return geometry.make_se3(geometry.quat_wxyz_to_matrix(np.asarray(q, np.float64)), np.asarray(t, np.float64))
+    return geometry.pose_from_quat_wxyz(record["rotation"], record["translation"])
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -258,15 +253,6 @@ def _nearest_sweeps(tb: _Tables, lidar_sd: dict, t_us: int, k: int, cache: dict)
     return [_sensor_record(tb, sd, cache) for sd in found[:k]]
 
 
-def _yaw_wxyz(q) -> float:
-    """Heading atan2(R10, R00) of a [w, x, y, z] quaternion (annotation rotations are yaw-only)."""
-    w, x, y, z = (float(v) for v in q)
-    n = w * w + x * x + y * y + z * z
-    if not n > 0:
-        raise ValueError("zero quaternion")
-    return math.atan2(2 * (x * y + w * z) / n, 1 - 2 * (y * y + z * z) / n)
-
-
 def _agents_of(tb: _Tables, sample: dict):
     """One sample's road-user annotations as a plain tuple (track_ids, boxes (N, 7) float64, classes).
 
@@ -280,7 +266,7 @@ def _agents_of(tb: _Tables, sample: dict):
             continue
         w, l, h = (float(x) for x in a["size"])
         try:
-            yaw = _yaw_wxyz(a["rotation"])
+            yaw = float(geometry.yaw_of(geometry.pose_from_quat_wxyz(a["rotation"], (0.0, 0.0, 0.0))))
         except (ValueError, TypeError) as e:
             raise BadInput(f"annotation {a['token']}: bad rotation ({e})",
                            os.path.join(tb.root, "sample_annotation.json")) from None

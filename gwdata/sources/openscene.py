@@ -275,7 +275,7 @@ def _pose(frame: dict) -> np.ndarray:
     q = _array(frame["ego2global_rotation"], (4,), "ego2global_rotation")
     if abs(np.linalg.norm(q) - 1) > 1e-3:
         raise ValueError(f"ego2global_rotation {q.tolist()} is not a unit quaternion")
-    return geometry.make_se3(geometry.quat_wxyz_to_matrix(q), t)
+    return geometry.pose_from_quat_wxyz(q, t)
 
 
 def _check_lidar2ego(frame: dict) -> None:
@@ -324,6 +324,9 @@ def _signals(frame: dict, notes: list, where: str) -> dict:
     return s
 
 
+ROAD_USERS = {"vehicle": "vehicle", "pedestrian": "pedestrian", "bicycle": "cyclist"}  # anns gt_names -> category
+
+
 def _agents(frame: dict, T_world_ego: np.ndarray, notes: list, where: str) -> Optional[AgentBoxes]:
     """World boxes from ``anns`` (ego-frame boxes, yaw relative to the pyquaternion ego yaw). None = no anns."""
     anns = frame.get("anns")
@@ -343,6 +346,9 @@ def _agents(frame: dict, T_world_ego: np.ndarray, notes: list, where: str) -> Op
         notes.append(f"{where}: {len(tracks) - len(keep)} duplicate track tokens dropped (first kept)")
         boxes, tracks = boxes[keep], [tracks[i] for i in keep]
         names = [names[i] for i in keep] if names else names
+    if names:  # road users only: traffic_cone, barrier, czone_sign and generic_object are not agents
+        keep = [i for i, n in enumerate(names) if n in ROAD_USERS]
+        boxes, tracks, names = boxes[keep], [tracks[i] for i in keep], [ROAD_USERS[names[i]] for i in keep]
     world = boxes.copy()
     world[:, :3] = geometry.transform_points(T_world_ego, boxes[:, :3])
     # box yaw = world yaw - ego yaw, with NAVSIM's (pyquaternion) ego yaw; not wrapped (the assembly wraps)
