@@ -163,6 +163,8 @@ def inspect(path, clip_index):
         click.echo(f"failed scenes: {len(m['failed_scenes'])} (see failures.jsonl)")
     if len(ds) == 0:
         return
+    if not -len(ds) <= clip_index < len(ds):
+        raise GwdataError(f"--clip {clip_index} is out of range: the dataset has {len(ds)} clips", m["_path"])
     c = ds[clip_index]
     meta = c["meta"]
     click.echo(f"clip {clip_index}: {meta['key']} (scene {meta['scene']}, camera {meta['camera']})")

@@ -110,36 +110,25 @@ def convert_scene(job: dict) -> dict:
             frames += asm.frames_processed
             fut_missing += asm.future_unavailable
         stage = "write"
-        record = {"scene": task.scene, "converter_version": job["header"]["converter"]["version"],
-                  "options_hash": job["header"]["options_hash"], "clip_skips": dict(sorted(skips.items())),
-                  "skip_examples": dict(sorted(examples.items())), "frames": frames,
-                  "future_unavailable": fut_missing, "notes": list(scene.notes)}
         if writer.clips == 0:
             writer.abort()
             writer = None
             # no clip and no skip reason: e.g. a scene filter selects nothing here; not a failure or a skip
             status = "skipped" if examples else "empty"
-            record.update(status=status, clips=0, part=None, sha256=None,
-                          reason="; ".join(examples.values()) or "no clip selected")
+            part_info = dict(status=status, clips=0, part=None, sha256=None,
+                             reason="; ".join(examples.values()) or "no clip selected")
         else:
             n = writer.clips
             digest = writer.close()
             writer = None
-            record.update(status="done", clips=n, part=f"parts/{name}.tar", sha256=digest)
-        write_json_atomic(work / "done" / f"{name}.json", record)
-        _clear(work / "failed" / f"{name}.json")
-        return record
+            part_info = dict(status="done", clips=n, part=f"parts/{name}.tar", sha256=digest)
+        return _finish_scene(work, name, job, task, part_info, skips=skips, examples=examples, frames=frames,
+                             future_unavailable=fut_missing, notes=scene.notes)
     except SkipScene as e:
         if writer is not None:
             writer.abort()
-        record = {"scene": task.scene, "status": "skipped", "clips": 0, "part": None, "sha256": None,
-                  "reason": _one_line(e), "stage": stage,
-                  "converter_version": job["header"]["converter"]["version"],
-                  "options_hash": job["header"]["options_hash"], "clip_skips": {}, "skip_examples": {},
-                  "frames": 0, "future_unavailable": 0, "notes": []}
-        write_json_atomic(work / "done" / f"{name}.json", record)
-        _clear(work / "failed" / f"{name}.json")
-        return record
+        return _finish_scene(work, name, job, task, dict(status="skipped", clips=0, part=None, sha256=None,
+                                                         reason=_one_line(e), stage=stage))
     except Exception as e:  # one scene's failure must not stop the others
         if writer is not None:
             writer.abort()
@@ -147,6 +136,18 @@ def convert_scene(job: dict) -> dict:
                   "traceback": traceback.format_exc()}
         write_json_atomic(work / "failed" / f"{name}.json", record)
         return record
+
+
+def _finish_scene(work, name, job, task, part_info, skips=(), examples=None, frames=0, future_unavailable=0,
+                  notes=()):
+    """Write a scene's done record (and clear its failure record); returns the record."""
+    record = {"scene": task.scene, "converter_version": job["header"]["converter"]["version"],
+              "options_hash": job["header"]["options_hash"], "clip_skips": dict(sorted(Counter(skips).items())),
+              "skip_examples": dict(sorted((examples or {}).items())), "frames": frames,
+              "future_unavailable": future_unavailable, "notes": list(notes), **part_info}
+    write_json_atomic(work / "done" / f"{name}.json", record)
+    _clear(work / "failed" / f"{name}.json")
+    return record
 
 
 def _clear(path: Path):
@@ -206,7 +207,7 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
         tasks = tasks[part_spec[0]::part_spec[1]]
     if limit_scenes:
         tasks = tasks[:int(limit_scenes)]
-    if not tasks:
+    if not tasks and not part_spec:  # an empty share of a partitioned job is fine: it writes an empty manifest
         raise GwdataError("no scenes to convert (check --root, --split and filters)", root)
     split = src.split_name()
     version = cls.info.version
@@ -218,6 +219,7 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
     work = out / WORK
     for sub in ("parts", "done", "failed"):
         (work / sub).mkdir(parents=True, exist_ok=True)
+    _claim_folder(work, header, partition if part_spec else None, overwrite)
     remove_stale_temps(out)
     if overwrite:
         for sub in ("parts", "done", "failed"):
@@ -237,10 +239,10 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
 
     # Pack every finished scene, in scene order, into the final shards.
     failed_scenes = [t.scene for t in tasks if done.get(t.scene) is None]
-    _write_failures(out, work, tasks, done)  # first: it must exist even when packing finds no clip at all
-    _pack(out, work, tasks, done, header, part_spec, failed_scenes, max_shard_clips, max_shard_bytes, summary)
     summary.failed = len(failed_scenes)
     summary.skipped = sum(1 for t in tasks if (done.get(t.scene) or {}).get("status") == "skipped")
+    _write_failures(out, work, tasks, done)  # first: it must exist even when packing finds no clip at all
+    _pack(out, work, tasks, done, header, part_spec, failed_scenes, max_shard_clips, max_shard_bytes, summary)
     for t in tasks:
         rec = done.get(t.scene)
         if rec:
@@ -251,6 +253,19 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
             summary.errors.append(f"{t.scene} [{err.get('stage', '?')}]: {err.get('error', 'not converted')}")
     summary.seconds = time.monotonic() - t_start
     return summary
+
+
+def _claim_folder(work: Path, header: dict, partition, overwrite: bool):
+    """One output folder holds one job: packing deletes shards it did not write, so two partitions (or two
+    sources) sharing a folder would destroy each other's output. Refuse that up front."""
+    mine = {"source": header["source"], "split": header["split"], "partition": partition}
+    path = work / "job.json"
+    theirs = _load_json(path)
+    if theirs is not None and theirs != mine and not overwrite:
+        raise GwdataError(f"this folder already holds {theirs['source']}/{theirs['split']} partition "
+                          f"{theirs['partition'] or 'all'}; give each job (each --partition) its own --out, "
+                          "or pass --overwrite", work.parent)
+    write_json_atomic(path, mine)
 
 
 def _run_jobs(jobs, workers, progress, summary, done):
@@ -315,14 +330,13 @@ def _pack(out, work, tasks, done, header, part_spec, failed_scenes, max_clips, m
         if rec["status"] == "done":
             for _key, members in _iter_part_clips(work / rec["part"]):
                 writer.add_encoded(members)
-    extra = {"scenes": {"total": len(tasks), "failed": len(failed_scenes),
-                        "skipped": sum(1 for t in tasks if (done.get(t.scene) or {}).get("status") == "skipped")},
+    extra = {"scenes": {"total": len(tasks), "failed": len(failed_scenes), "skipped": summary.skipped},
              "clip_skips": dict(sorted(skips.items()))}
     if failed_scenes:
         extra["failed_scenes"] = sorted(failed_scenes)
     if part_spec:
         extra["partition"] = f"{part_spec[0]}/{part_spec[1]}"
-    if not writer._rows:
+    if not writer._rows and tasks:
         writer.abort()
         raise GwdataError(f"no clips were produced ({len(failed_scenes)} scenes failed); see failures.jsonl", out)
     manifest = writer.close(extra)

@@ -8,6 +8,7 @@ import numpy as np
 import pyarrow.compute as pc
 
 from . import clip as clipfmt
+from .errors import GwdataError
 from .manifest import load_index, load_manifest
 from .shards import RangeReader
 
@@ -39,21 +40,18 @@ class ClipDataset:
         coded = pc.dictionary_encode(names.values)
         self._vocab = coded.dictionary.to_pylist()
         self._name_codes = coded.indices.to_numpy()
-        self._wanted_codes = np.array([self._wanted(n) for n in self._vocab], dtype=bool)
+        fmt = self.manifest["clip_format"]
+        counts = {"n_obs": fmt.get("n_obs"), "n_fut": fmt.get("n_fut")}
+        if self.index.num_rows and not all(isinstance(v, int) for v in counts.values()):
+            raise GwdataError("manifest clip_format lacks n_obs/n_fut (mixed frame counts)", self.manifest["_path"])
+        wanted = clipfmt.member_filter(self.fields, self.frames, counts) if self.index.num_rows else bool
+        self._wanted_codes = np.array([wanted(n) for n in self._vocab], dtype=bool)
         self._offsets = self.index.column("member_offsets").combine_chunks().values.to_numpy()
         self._sizes = self.index.column("member_sizes").combine_chunks().values.to_numpy()
         self.keys = self.index.column("key").to_pylist()
 
     def __len__(self) -> int:
         return len(self.keys)
-
-    def _wanted(self, name: str) -> bool:
-        if name == "meta.json":
-            return True
-        if name == "geom.npz":
-            return any(f not in ("meta", "images", "depth") for f in self.fields)
-        return name.endswith(".depth.png") and ("depth" in self.fields or "points" in self.fields) \
-            or name.endswith(".jpg") and "images" in self.fields
 
     def read_members(self, i: int) -> dict:
         """Raw bytes of the members clip ``i``'s decode needs, keyed by member name."""
@@ -71,7 +69,12 @@ class ClipDataset:
         i = int(i)
         if i < 0:
             i += len(self)
-        return clipfmt.decode_clip(self.read_members(i), fields=self.fields, frames=self.frames)
+        members = self.read_members(i)
+        try:
+            return clipfmt.decode_clip(members, fields=self.fields, frames=self.frames)
+        except (ValueError, KeyError, OSError) as e:
+            raise GwdataError(f"clip {self.keys[i]} cannot be decoded ({type(e).__name__}: {e})",
+                              self._shard_paths[self._shard_codes[i]]) from None
 
     def __iter__(self):
         for i in range(len(self)):

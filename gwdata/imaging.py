@@ -23,10 +23,6 @@ class OutputPlan:
     out_hw: tuple
     K_out: np.ndarray
 
-    @property
-    def scale(self):
-        return (self.out_hw[1] / self.crop[2], self.out_hw[0] / self.crop[3])
-
 
 def _centred_crop(c: float, n: int, want: float) -> tuple:
     """Integer window of length <= want inside [0, n) whose centre is as close as possible to pixel c."""
@@ -123,26 +119,26 @@ def resample_image(image, plan: OutputPlan) -> np.ndarray:
 def resample_depth(depth, plan: OutputPlan, edge_ratio: float = 1.05) -> np.ndarray:
     """Resample dense depth (0 = invalid) to the output grid without blending across depth edges.
 
-    Each output pixel centre maps to a sub-pixel source location. Where its 2x2 source neighbours are all
-    valid and within ``edge_ratio`` of each other the value is bilinear; elsewhere it is the nearest neighbour.
+    Each output pixel centre maps to a sub-pixel source location (pixel-centre rule). Where its 2x2 source
+    neighbours are all valid and within ``edge_ratio`` of each other the value is bilinear (exact float
+    weights: cv2.remap quantises them to 1/32 px, centimetres on steep ground); elsewhere it is the nearest
+    neighbour, so no value is invented between a foreground edge and the background.
     """
     d = np.asarray(depth, dtype=np.float32)
     x0, y0, wc, hc = plan.crop
     H, W = plan.out_hw
     if (H, W) == (hc, wc):
         return np.ascontiguousarray(d[y0:y0 + hc, x0:x0 + wc])
-    u = (np.arange(W) + 0.5) * (wc / W) - 0.5 + x0
-    v = (np.arange(H) + 0.5) * (hc / H) - 0.5 + y0
-    mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
-    near = cv2.remap(d, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
-    lin = cv2.remap(d, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    kernel = np.ones((2, 2), np.uint8)
-    # erode/dilate with a 2x2 kernel anchored at (0, 0) give the min/max over the pixel and its +x/+y
-    # neighbours, i.e. over the four samples bilinear interpolation at (floor(u), floor(v)) blends.
-    lo = cv2.erode(d, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
-    hi = cv2.dilate(d, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
-    fx = np.clip(np.floor(mx).astype(np.int64), 0, d.shape[1] - 1)
-    fy = np.clip(np.floor(my).astype(np.int64), 0, d.shape[0] - 1)
-    lo_s, hi_s = lo[fy, fx], hi[fy, fx]
-    smooth = (lo_s > 0) & (hi_s <= lo_s * edge_ratio)
+    u = np.clip((np.arange(W) + 0.5) * (wc / W) - 0.5 + x0, 0, d.shape[1] - 1)
+    v = np.clip((np.arange(H) + 0.5) * (hc / H) - 0.5 + y0, 0, d.shape[0] - 1)
+    iu, iv = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    ju, jv = np.minimum(iu + 1, d.shape[1] - 1), np.minimum(iv + 1, d.shape[0] - 1)
+    fu, fv = (u - iu).astype(np.float32)[None, :], (v - iv).astype(np.float32)[:, None]
+    d00, d01 = d[np.ix_(iv, iu)], d[np.ix_(iv, ju)]
+    d10, d11 = d[np.ix_(jv, iu)], d[np.ix_(jv, ju)]
+    lin = (1 - fv) * ((1 - fu) * d00 + fu * d01) + fv * ((1 - fu) * d10 + fu * d11)
+    near = d[np.ix_(np.rint(v).astype(np.int64), np.rint(u).astype(np.int64))]
+    lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
+    hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
+    smooth = (lo > 0) & (hi <= lo * edge_ratio)
     return np.where(smooth, lin, near).astype(np.float32)

@@ -230,8 +230,11 @@ def merge_manifests(paths, out_folder) -> dict:
             seen.add(r["key"])
             r["shard"] = relmap[r["shard"]]
             rows.append(r)
-    formats = {json.dumps(m["clip_format"], sort_keys=True) for m in parts}
-    clip_format = ref["clip_format"] if len(formats) == 1 else {"mixed": [json.loads(f) for f in sorted(formats)]}
+    # empty parts (idle shares of a partitioned job) have no format of their own
+    formats = {json.dumps(m["clip_format"], sort_keys=True) for m in parts if m["index"]["rows"]} or \
+        {json.dumps(ref["clip_format"], sort_keys=True)}
+    clip_format = json.loads(next(iter(formats))) if len(formats) == 1 else \
+        {"mixed": [json.loads(f) for f in sorted(formats)]}
     header = {k: ref[k] for k in ("source", "split", "converter", "options", "options_hash") if k in ref}
     failed = sorted({s for m in parts for s in m.get("failed_scenes", [])})
     extra = {"merged_from": [os.path.relpath(Path(m["_path"]), out_folder) for m in parts]}

@@ -6,6 +6,7 @@ Entries are imported lazily so `gwdata --help` does not import a dataset's devki
 from __future__ import annotations
 
 import importlib
+import importlib.util
 
 from ..errors import GwdataError
 from .base import Source
