@@ -77,22 +77,29 @@ def next_at_step(t_us: np.ndarray, i: int, step_s: float):
 
 
 def select_frames(timestamps_us, step_s: float) -> list:
-    """Split a stream into segments of frames spaced ``step_s`` apart, chosen from the timestamps.
+    """Split a stream into chains of frames spaced ``step_s`` apart, chosen from the timestamps.
 
-    Each next frame is :func:`next_at_step` of the last; none ends the segment, so clips never span a gap (in
-    particular none larger than 1.5 x step). Returns lists of stream indices.
+    Each next frame is :func:`next_at_step` of the last, so a chain never spans a gap (in particular none
+    larger than 1.5 x step). Every frame not yet in a chain starts one, so a stream faster than the step gives
+    one chain per phase (10 Hz at 0.5 s: five interleaved chains, frames 0, 5, 10... then 1, 6, 11...) and no
+    frame is wasted; chains are disjoint, so each frame is the current frame of at most one clip. Returns lists
+    of stream indices, ordered by their first frame.
     """
     t = np.asarray(timestamps_us, dtype=np.int64)
     if t.size and np.any(np.diff(t) <= 0):
         raise BadInput("frame timestamps are not strictly increasing")
-    segments, i = [], 0
-    while i < len(t):
-        seg = [i]
-        while (j := next_at_step(t, seg[-1], step_s)) is not None:
-            seg.append(j)
-        segments.append(seg)
-        i = seg[-1] + 1
-    return segments
+    used = np.zeros(len(t), dtype=bool)
+    chains = []
+    for i in range(len(t)):
+        if used[i]:
+            continue
+        chain = [i]
+        used[i] = True
+        while (j := next_at_step(t, chain[-1], step_s)) is not None and not used[j]:
+            chain.append(j)
+            used[j] = True
+        chains.append(chain)
+    return chains
 
 
 @dataclass
@@ -303,8 +310,8 @@ class StreamAssembler:
         F = o.n_frames
         for seg in select_frames(self._times, o.step_s):
             if len(seg) < F:
-                self._skip("segment shorter than a clip", f"{self.scene}/{self.camera}: {len(seg)} frames at "
-                           f"{o.step_s}s step, a clip needs {F}")
+                self._skip("chain of frames shorter than a clip", f"{self.scene}/{self.camera}: {len(seg)} "
+                           f"frames at {o.step_s}s steps from frame {self.frames[seg[0]].token}, a clip needs {F}")
                 continue
             for a in range(0, len(seg) - F + 1, o.stride):
                 idx = seg[a:a + F]

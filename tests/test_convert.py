@@ -57,11 +57,12 @@ def _copy_raw(raw, dest):
 
 def test_select_frames_from_timestamps():
     t = [0, 100_000, 200_000, 300_000, 400_000, 500_000, 1_000_000, 1_500_000, 3_100_000, 3_600_000]
-    assert select_frames(t, 0.5) == [[0, 5, 6, 7], [8, 9]]
+    # 0 -> 5 -> 6 -> 7, then the gap to 3.1 s; frames 1-4 start their own (short) chains at their phase
+    assert select_frames(t, 0.5) == [[0, 5, 6, 7], [1], [2], [3], [4], [8, 9]]
     ten_hz = [int(1e5 * k + 5e4) for k in range(50)]
-    seg = select_frames(ten_hz, 0.5)
-    assert seg[0] == list(range(0, 50, 5))  # every fifth frame, computed from the timestamps
-    assert all(len(s) == 1 for s in seg[1:])  # the tail frames 46..49 cannot start a 0.5 s chain
+    chains = select_frames(ten_hz, 0.5)
+    # every fifth frame, computed from the timestamps; the five phases give five disjoint chains
+    assert chains == [list(range(p, 50, 5)) for p in range(5)]
     jitter = [0, 497_000, 1_004_000, 1_650_000, 2_150_000]
     assert select_frames(jitter, 0.5) == [[0, 1, 2], [3, 4]]
 

@@ -128,7 +128,8 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     assert summary.scenes == 7
     by_scene = _by_scene(out)
     assert sorted(by_scene) == [A, B, C, MISSING_DEPTH]
-    assert len(by_scene[A]) == 5 and len(by_scene[B]) == 1 and len(by_scene[C]) == 1
+    # 10 Hz at 0.5 s steps: five interleaved chains (phases); A's 56 frames give chains of 12, 11, 11, 11, 11
+    assert len(by_scene[A]) == 5 + 4 * 4 and len(by_scene[B]) == 1 and len(by_scene[C]) == 1
     fails = {f["scene"]: f for f in map(json.loads, open(os.path.join(out, "failures.jsonl")))}
     assert set(fails) == {NO_CAMERA, CORRUPT, "scene_000009"}
     cal = os.path.join(root, NO_CAMERA, "calibration", os.path.basename(info[A]["calibration"]))
@@ -143,7 +144,8 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     lost = os.path.join(root, MISSING_DEPTH, "depth", "yaw-0", f"{LOST_STEMS[0]}.npz")
     assert lost in rec["skip_examples"]["observed frame lacks sensor data"]
     assert any("2 of 56 frames have no depth file" in n for n in rec["notes"])
-    (clip,) = by_scene[MISSING_DEPTH]
+    assert len(by_scene[MISSING_DEPTH]) == 21 - 4  # both lost stems are in phase 0
+    (clip,) = [c for c in by_scene[MISSING_DEPTH] if LOST_STEMS[1] in c["meta"]["frame_tokens"]]
     avail = clip["meta"]["available"]["depth"]
     assert avail == [True] * 5 + [False] + [True] * 2  # stem 455 is future frame 5 of the last clip
     assert clip["meta"]["frame_tokens"][5] == LOST_STEMS[1]
@@ -155,12 +157,17 @@ def test_10hz_scene_gives_half_second_steps_from_timestamps_and_from_stems(raw, 
     for name, source in ((A, "timestamp"), (B, "stem")):
         s = info[name]
         assert s["time_source"] == source
-        for k, c in enumerate(by_scene[name]):
+        starts = []
+        for c in by_scene[name]:
             m = c["meta"]
             assert m["time_source"] == source
-            assert m["frame_tokens"] == s["stems"][5 * k:5 * k + 40:5]  # every fifth 10 Hz frame
-            assert m["timestamps_us"] == s["timestamps_us"][5 * k:5 * k + 40:5]
+            i0 = s["stems"].index(m["frame_tokens"][0])
+            starts.append(i0)
+            assert m["frame_tokens"] == s["stems"][i0:i0 + 40:5]  # every fifth 10 Hz frame
+            assert m["timestamps_us"] == s["timestamps_us"][i0:i0 + 40:5]
             assert np.all(np.diff(m["timestamps_us"]) == 500_000)
+        # every frame that has 7 more frames at 0.5 s after it starts exactly one clip, whatever its phase
+        assert sorted(starts) == list(range(len(s["stems"]) - 35))
     assert by_scene[A][0]["meta"]["timestamps_us"][0] == 1675829175834000  # RFC 3339 -> Unix us
     assert by_scene[B][0]["meta"]["timestamps_us"][0] == 50_000           # stem 005 = 0.05 s
     assert by_scene[C][0]["meta"]["split"] == "val"

@@ -106,7 +106,7 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     by_scene = _by_scene(out)
     assert sorted(by_scene) == [POSED, NO_JSON, NO_POSE, TEN_HZ, MISSING_DEPTH]
     assert len(by_scene[POSED]) == 13 and len(by_scene[NO_JSON]) == 13 and len(by_scene[NO_POSE]) == 1
-    assert len(by_scene[TEN_HZ]) == 1
+    assert len(by_scene[TEN_HZ]) == 5  # 40 frames at 10 Hz, 0.5 s steps: one 8-frame clip per phase
     fails = {f["scene"]: f for f in map(json.loads, open(os.path.join(out, "failures.jsonl")))}
     assert set(fails) == {NO_CAMERA, CORRUPT}
     assert fails[NO_CAMERA]["error"] == f"{cal_path}: calibration has no CS_FRONT entry (has: HDL_32E, HDL_64E)"
@@ -126,12 +126,16 @@ def test_timing_from_timestamps_and_from_stems(raw, converted):
                                (TEN_HZ, "stem", 5)):
         s = info[name]
         assert s["time_source"] == source
-        for k, c in enumerate(by_scene[name]):
+        starts = []
+        for c in by_scene[name]:
             m = c["meta"]
             assert m["time_source"] == source
-            assert m["frame_tokens"] == s["stems"][step * k:step * (k + 8):step]
-            assert m["timestamps_us"] == s["timestamps_us"][step * k:step * (k + 8):step]
+            i0 = s["stems"].index(m["frame_tokens"][0])
+            starts.append(i0)
+            assert m["frame_tokens"] == s["stems"][i0:i0 + 8 * step:step]
+            assert m["timestamps_us"] == s["timestamps_us"][i0:i0 + 8 * step:step]
             assert np.all(np.diff(m["timestamps_us"]) == 500_000)
+        assert sorted(starts) == list(range(len(s["stems"]) - 7 * step))  # every frame with room starts a clip
     assert by_scene[NO_JSON][0]["meta"]["timestamps_us"][0] == 250_000  # stem 025 = 0.25 s
     assert by_scene[TEN_HZ][0]["meta"]["frame_tokens"][:2] == ["000000000000000025", "000000000000000075"]
 
