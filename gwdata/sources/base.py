@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from .. import geometry
-from ..errors import BadInput
+from ..errors import BadInput, GwdataError
 
 
 @dataclass(frozen=True)
@@ -160,6 +160,26 @@ class Source:
     def read_depth(cls, path) -> np.ndarray:
         """(H, W) float32 planar depth in metres, raw (invalid values are masked by the assembly)."""
         raise NotImplementedError(f"{cls.__name__} has no dense-depth reader")
+
+
+def split_camera_option(value):
+    """The --cameras option: None or '' -> None (the source's default camera), 'all' (any case) -> 'all',
+    otherwise the comma-separated (or list) names, stripped and de-duplicated in order."""
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return None
+    names = [str(n).strip() for n in (value if isinstance(value, (list, tuple)) else str(value).split(","))]
+    names = [n for n in names if n]
+    if [n.lower() for n in names] == ["all"]:
+        return "all"
+    return list(dict.fromkeys(names))
+
+
+def known_cameras(names, known, dataset: str) -> list:
+    """``names`` if every one is in ``known``, else a one-line error listing the known cameras."""
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise GwdataError(f"unknown {dataset} camera(s) {', '.join(bad) or '(none)'}; known: {', '.join(known)}, all")
+    return list(names)
 
 
 def read_bytes(path) -> bytes:

@@ -46,7 +46,8 @@ import numpy as np
 from .. import geometry
 from ..errors import BadInput, GwdataError, SkipScene
 from .base import (AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo,
-                   fill_motion_from_poses, read_bytes, unknown_signals)
+                   fill_motion_from_poses, known_cameras, read_bytes, split_camera_option,
+                   unknown_signals)
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 LIDAR = "LIDAR_TOP"
@@ -455,18 +456,10 @@ def can_signals(can_root, scene: str, times_us) -> tuple:
 
 
 def _parse_cameras(spec) -> tuple:
-    if spec is None or spec == "":
+    names = split_camera_option(spec)
+    if names is None:
         return ("CAM_FRONT",)
-    if isinstance(spec, (list, tuple)):
-        names = [str(c).strip() for c in spec]
-    elif str(spec).strip().lower() == "all":
-        return CAMERAS
-    else:
-        names = [c.strip() for c in str(spec).split(",") if c.strip()]
-    bad = [c for c in names if c not in CAMERAS]
-    if bad or not names:
-        raise GwdataError(f"unknown nuScenes camera(s) {', '.join(bad) or '(none)'}; known: {', '.join(CAMERAS)}, all")
-    return tuple(dict.fromkeys(names))
+    return CAMERAS if names == "all" else tuple(known_cameras(names, CAMERAS, "nuScenes"))
 
 
 class NuScenesSource(Source):

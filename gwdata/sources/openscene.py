@@ -46,7 +46,8 @@ import numpy as np
 from .. import geometry
 from ..errors import BadInput, GwdataError
 from . import pcd, safe_pickle
-from .base import AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo, unknown_signals
+from .base import (AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo, known_cameras,
+                   split_camera_option, unknown_signals)
 
 CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 LOG_DIRS = ("navsim_logs", "meta_datas")  # NAVSIM naming, OpenScene naming
@@ -234,17 +235,13 @@ def jpeg_size(path) -> Optional[tuple]:
 
 
 def parse_cameras(value) -> list:
-    """--cameras: None -> [CAM_F0]; 'all' -> the eight cameras; else a comma-separated list of names."""
-    if value is None or (isinstance(value, str) and not value.strip()):
+    """--cameras: None -> [CAM_F0]; 'all' -> the eight cameras; else a comma-separated list (any case)."""
+    names = split_camera_option(value)
+    if names is None:
         return [OpenSceneSource.info.default_camera]
-    names = value if isinstance(value, (list, tuple)) else str(value).split(",")
-    names = [n.strip().upper() for n in names if n.strip()]
-    if names == ["ALL"]:
+    if names == "all":
         return list(CAMERAS)
-    unknown = [n for n in names if n not in CAMERAS]
-    if unknown:
-        raise GwdataError(f"unknown OpenScene camera(s) {', '.join(unknown)}; known: {', '.join(CAMERAS)} or all")
-    return list(dict.fromkeys(names))
+    return known_cameras(list(dict.fromkeys(n.upper() for n in names)), CAMERAS, "OpenScene")
 
 
 def _relpath(value, what: str) -> str:

@@ -34,20 +34,12 @@ import os
 
 from ..errors import BadInput, SkipScene
 from . import dgp
-from .base import FrameRecord, SceneData, SceneTask, SourceInfo, fill_motion_from_poses, unknown_signals
+from .base import (FrameRecord, SceneData, SceneTask, SourceInfo, fill_motion_from_poses, split_camera_option,
+                   unknown_signals)
 
 PD4D_CAMERAS = tuple(f"camera{i}" for i in range(16)) + ("yaw-60", "yaw-0", "yaw-neg-60")
 DEFAULT_CAMERA = "yaw-0"
 SUPPORTED_MODELS = (0,)  # pinhole / Brown-Conrady; fisheye models 1, 3 and orthographic 6 are not supported
-
-
-def parse_cameras(value):
-    """--cameras value -> None (default camera), 'all', or a list of names."""
-    if value is None or str(value).strip() == "":
-        return None
-    if str(value).strip().lower() == "all":
-        return "all"
-    return [c.strip() for c in str(value).split(",") if c.strip()]
 
 
 class ParallelDomainSource(dgp.DGPSource):
@@ -116,7 +108,7 @@ class ParallelDomainSource(dgp.DGPSource):
 
         if not scene.samples:
             raise SkipScene(f"scene {task.scene} has no samples", path)
-        cameras, notes = _choose_cameras(parse_cameras(options.get("cameras")), scene, calibration, path)
+        cameras, notes = _choose_cameras(split_camera_option(options.get("cameras")), scene, calibration, path)
         streams = {}
         time_source = "timestamp"
         for cam in cameras:
