@@ -200,6 +200,38 @@ def test_devkit_projection_matches_our_chain(raw, nusc):
     assert worst_px < 0.25 and worst_rel < 1e-3
 
 
+def test_devkit_projection_matches_our_stored_depth_maps(native, raw, nusc):
+    """End to end: the devkit's projected LiDAR, z-buffered per pixel, equals the depth our converter stored."""
+    out, _ = native
+    _, info = raw
+    samples = {s["data"]["CAM_FRONT"]: s for s in info["scenes"]["scene-0001"]["samples"]}
+    clip = load_clips(out, "scene-0001", fields=["meta", "depth", "intrinsics"])[0]
+    checked = 0
+    for j, tok in enumerate(clip["meta"]["frame_tokens"]):
+        s = samples[tok]
+        sd = nusc.get("sample_data", tok)
+        K = np.array(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
+        x0 = int(round(K[0, 2] - clip["intrinsics"][j][0, 2]))  # the native output's centring crop
+        y0 = int(round(K[1, 2] - clip["intrinsics"][j][1, 2]))
+        pts, depth, _ = nusc.explorer.map_pointcloud_to_image(s["data"]["LIDAR_TOP"], tok)
+        ours = clip["depth"][j]
+        H, W = ours.shape
+        u = np.rint(pts[0] - x0).astype(int)
+        v = np.rint(pts[1] - y0).astype(int)
+        keep = (u >= 2) & (u < W - 2) & (v >= 2) & (v < H - 2) & (depth <= 150)  # away from the strict borders
+        pix, z = v[keep] * W + u[keep], depth[keep]
+        nearest = np.full(H * W, np.inf)
+        np.minimum.at(nearest, pix, z)  # the devkit has no z-buffer: build one from its points
+        has = np.isfinite(nearest).reshape(H, W)
+        want = nearest.reshape(H, W)[has]
+        agree = np.abs(ours[has] - want) <= 1.0 / 512 + 1e-3 * want
+        # equal up to 16-bit storage and the devkit's float32 chain, except where a point sits on a pixel edge
+        # and the two roundings (0.04 px apart) pick different pixels
+        assert np.mean(agree) > 0.99
+        checked += int(has.sum())
+    assert checked > len(clip["meta"]["frame_tokens"]) * 3000
+
+
 def test_poses_and_trajectory_match_world(native, raw, world):
     out, _ = native
     _, info = raw
