@@ -15,6 +15,7 @@ done records, so a run killed at any moment and rerun yields byte-identical shar
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -27,7 +28,7 @@ from pathlib import Path
 
 from . import clip as clipfmt
 from .assembly import ClipOptions, StreamAssembler, options_hash
-from .atomic import remove_stale_temps, write_bytes_atomic, write_json_atomic
+from .atomic import canonical_json, remove_stale_temps, write_bytes_atomic, write_json_atomic
 from .errors import GwdataError, SkipScene
 from .manifest import MANIFEST_NAME, DatasetWriter
 from .shards import RangeReader, TarClipWriter, file_sha256, read_tar_members
@@ -313,12 +314,36 @@ def _iter_part_clips(path: Path):
     reader.close()
 
 
+def _packed_manifest(out: Path, digest: str):
+    """The folder's manifest if it was packed from exactly these done records and its files are all there."""
+    m = _load_json(out / MANIFEST_NAME)
+    if not m or m.get("packed_from") != digest:
+        return None
+    for s in m.get("shards", []):
+        p = out / s["path"]
+        if not p.exists() or p.stat().st_size != s["bytes"]:
+            return None
+    return m if (out / m["index"]["path"]).exists() else None
+
+
 def _pack(out, work, tasks, done, header, part_spec, failed_scenes, max_clips, max_bytes, summary):
-    _clear(out / MANIFEST_NAME)  # an incomplete folder must not look complete
     prefix = f"{header['source']}-{header['split']}"
     if part_spec:
         prefix += f"-p{part_spec[0]}of{part_spec[1]}"
     manifest_header = {k: header[k] for k in ("source", "split", "converter", "options", "options_hash")}
+    # packing is a pure function of these inputs: a rerun that changed none of them keeps the shards as they are
+    inputs = {"header": manifest_header, "prefix": prefix, "limits": [max_clips, max_bytes],
+              "partition": list(part_spec) if part_spec else None, "failed": sorted(failed_scenes),
+              "scenes": [[t.scene, (done.get(t.scene) or {}).get("status"), (done.get(t.scene) or {}).get("sha256"),
+                          (done.get(t.scene) or {}).get("clip_skips")] for t in tasks]}
+    digest = hashlib.sha256(canonical_json(inputs)).hexdigest()[:16]
+    existing = _packed_manifest(out, digest)
+    if existing is not None:
+        _remove_stale_shards(out, existing)  # a run killed right after writing its manifest left them
+        summary.manifest = existing
+        summary.clips = existing["totals"]["clips"]
+        return
+    _clear(out / MANIFEST_NAME)  # an incomplete folder must not look complete
     writer = DatasetWriter(out, manifest_header, prefix=clipfmt.sanitize_key(prefix), max_clips=max_clips,
                            max_bytes=max_bytes)
     skips = Counter()
@@ -331,21 +356,25 @@ def _pack(out, work, tasks, done, header, part_spec, failed_scenes, max_clips, m
             for _key, members in _iter_part_clips(work / rec["part"]):
                 writer.add_encoded(members)
     extra = {"scenes": {"total": len(tasks), "failed": len(failed_scenes), "skipped": summary.skipped},
-             "clip_skips": dict(sorted(skips.items()))}
+             "clip_skips": dict(sorted(skips.items())), "packed_from": digest}
     if failed_scenes:
         extra["failed_scenes"] = sorted(failed_scenes)
     if part_spec:
         extra["partition"] = f"{part_spec[0]}/{part_spec[1]}"
-    if not writer._rows and tasks:
+    if writer.clips == 0 and tasks:
         writer.abort()
         raise GwdataError(f"no clips were produced ({len(failed_scenes)} scenes failed); see failures.jsonl", out)
     manifest = writer.close(extra)
+    _remove_stale_shards(out, manifest)
+    summary.manifest = manifest
+    summary.clips = manifest["totals"]["clips"]
+
+
+def _remove_stale_shards(out: Path, manifest: dict):
     keep = {s["path"] for s in manifest["shards"]}
     for p in (out / "shards").glob("*.tar"):
         if f"shards/{p.name}" not in keep:
             p.unlink()
-    summary.manifest = manifest
-    summary.clips = manifest["totals"]["clips"]
 
 
 def _write_failures(out, work, tasks, done):

@@ -114,6 +114,10 @@ class DatasetWriter:
         self._metas = []
         self._keys = set()
 
+    @property
+    def clips(self) -> int:
+        return len(self._rows)
+
     def add(self, clip: dict):
         self.add_encoded(clipfmt.encode_clip(clip))
 
