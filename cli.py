@@ -25,10 +25,12 @@ class _Group(click.Group):
                 raise
             click.echo(f"error: {e}", err=True)
             sys.exit(2)
+        except BrokenPipeError:
+            raise
         except (ValueError, OSError) as e:
             if ctx.obj and ctx.obj.get("debug"):
                 raise
-            click.echo(f"error: {type(e).__name__}: {e}", err=True)
+            click.echo(f"error: {e}" if isinstance(e, ValueError) else f"error: {type(e).__name__}: {e}", err=True)
             sys.exit(2)
 
 
@@ -51,6 +53,8 @@ def _size(ctx, param, value):
         w, h = (int(x) for x in value.lower().split("x"))
     except ValueError:
         raise click.BadParameter("want WxH, e.g. 518x294") from None
+    if w < 14 or h < 14:
+        raise click.BadParameter("width and height must be at least 14 (one ViT patch)")
     return (w, h)
 
 
@@ -104,8 +108,11 @@ def _run_convert(source_name, **kw):
                       max_shard_bytes=kw["shard_bytes"], progress=not kw["no_progress"], echo=click.echo)
     for line in summary.lines():
         click.echo(line)
-    click.echo(f"dataset: {kw['out']}/manifest.json")
-    if summary.errors:
+    if summary.manifest is not None:
+        click.echo(f"dataset: {kw['out']}/manifest.json")
+    else:
+        click.echo(f"no dataset written: no scene produced a clip; see {kw['out']}/failures.jsonl")
+    if summary.errors or summary.manifest is None:
         sys.exit(1)
 
 
@@ -235,7 +242,11 @@ cli.add_command(mix)
 
 
 def main():
-    cli(obj={})
+    try:
+        cli(obj={})
+    except BrokenPipeError:  # e.g. `gwdata inspect DIR | head`: the reader left, nothing to report
+        sys.stderr.close()
+        sys.exit(0)
 
 
 if __name__ == "__main__":

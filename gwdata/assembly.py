@@ -44,8 +44,8 @@ class ClipOptions:
             raise ValueError("n_obs >= 1, n_fut >= 0, stride >= 1 and step > 0 are required")
         if not 0 < self.max_depth <= clipfmt.MAX_STORED_DEPTH:
             raise ValueError(f"--max-depth must be in (0, {clipfmt.MAX_STORED_DEPTH:.2f}] m (16-bit depth storage)")
-        if self.size is not None and (self.size[0] < 1 or self.size[1] < 1):
-            raise ValueError("--size must be positive")
+        if self.size is not None and self.native_res:
+            raise ValueError("--size and --native-res exclude each other")
 
     @property
     def n_frames(self) -> int:

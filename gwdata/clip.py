@@ -197,6 +197,21 @@ def empty_agents() -> dict:
 # Decoding
 
 
+def check_frames(frames) -> dict:
+    """Validate a ``frames`` argument: {per-frame field: 'all'|'obs'|'fut'|[int indices]}; returns a copy."""
+    out = dict(frames or {})
+    for field, spec in out.items():
+        if field not in PER_FRAME_FIELDS:
+            raise ValueError(f"frames: {field!r} is not a per-frame field ({', '.join(PER_FRAME_FIELDS)})")
+        if isinstance(spec, str):
+            if spec not in ("all", "obs", "fut"):
+                raise ValueError(f"frames[{field!r}] = {spec!r}: use 'all', 'obs', 'fut' or a list of indices")
+        elif spec is not None and not (hasattr(spec, "__iter__") and all(isinstance(i, (int, np.integer))
+                                                                        for i in spec)):
+            raise ValueError(f"frames[{field!r}] = {spec!r}: use 'all', 'obs', 'fut' or a list of indices")
+    return out
+
+
 def frame_selection(spec, meta) -> list:
     """Frame indices for a per-frame field: 'all', 'obs', 'fut', or an explicit list of indices."""
     n_obs, F = meta["n_obs"], meta["n_obs"] + meta["n_fut"]

@@ -49,6 +49,8 @@ class Summary:
     seconds: float = 0.0
     future_unavailable: int = 0
     clip_skips: Counter = field(default_factory=Counter)
+    skip_examples: dict = field(default_factory=dict)
+    scene_skips: list = field(default_factory=list)
     errors: list = field(default_factory=list)
     manifest: dict = None
 
@@ -56,12 +58,14 @@ class Summary:
         fps = self.frames / self.seconds if self.seconds > 0 else 0.0
         out = [f"scenes: {self.scenes} ({self.converted} converted, {self.reused} already done, "
                f"{self.skipped} skipped, {self.failed} failed)",
+               *(f"skipped scene: {s}" for s in self.scene_skips[:10]),
                f"clips: {self.clips} in the manifest; {self.frames} source frames processed this run "
                f"({fps:.1f} frames/s)"]
         if self.future_unavailable:
             out.append(f"clips with some future frame unavailable (flagged in meta): {self.future_unavailable}")
         for reason, n in sorted(self.clip_skips.items()):
-            out.append(f"clips skipped: {n} x {reason}")
+            example = self.skip_examples.get(reason)
+            out.append(f"clips skipped: {n} x {reason}" + (f" (e.g. {example})" if example else ""))
         for e in self.errors[:10]:
             out.append(f"error: {e}")
         if len(self.errors) > 10:
@@ -227,6 +231,13 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
             for p in (work / sub).iterdir():
                 p.unlink()
     done = {t.scene: _done_ok(work, t.scene, header) for t in tasks}
+    stale = [t.scene for t in tasks if done[t.scene] is None and (work / "done" / f"{_scene_file(t.scene)}.json").exists()]
+    if retry_failed and stale:
+        raise GwdataError(f"{len(stale)} finished scenes were converted with other options or another converter "
+                          f"version (e.g. {stale[0]}); --retry-failed only retries failed scenes: drop it to "
+                          "reconvert them", out)
+    if stale:
+        echo(f"options or converter version changed: reconverting {len(stale)} finished scene(s)")
     if retry_failed:
         pending = [t for t in tasks if (work / "failed" / f"{_scene_file(t.scene)}.json").exists()]
     else:
@@ -248,7 +259,11 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
         rec = done.get(t.scene)
         if rec:
             summary.clip_skips.update(rec.get("clip_skips", {}))
+            for reason, example in rec.get("skip_examples", {}).items():
+                summary.skip_examples.setdefault(reason, example)
             summary.future_unavailable += rec.get("future_unavailable", 0)
+            if rec["status"] == "skipped":
+                summary.scene_skips.append(f"{t.scene}: {rec.get('reason', '')}")
         else:
             err = _load_json(work / "failed" / f"{_scene_file(t.scene)}.json") or {}
             summary.errors.append(f"{t.scene} [{err.get('stage', '?')}]: {err.get('error', 'not converted')}")
@@ -361,9 +376,9 @@ def _pack(out, work, tasks, done, header, part_spec, failed_scenes, max_clips, m
         extra["failed_scenes"] = sorted(failed_scenes)
     if part_spec:
         extra["partition"] = f"{part_spec[0]}/{part_spec[1]}"
-    if writer.clips == 0 and tasks:
+    if writer.clips == 0 and tasks:  # every scene failed or was skipped: no dataset, the summary says why
         writer.abort()
-        raise GwdataError(f"no clips were produced ({len(failed_scenes)} scenes failed); see failures.jsonl", out)
+        return
     manifest = writer.close(extra)
     _remove_stale_shards(out, manifest)
     summary.manifest = manifest

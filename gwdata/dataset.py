@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
+
+import cv2
 
 import numpy as np
 import pyarrow.compute as pc
@@ -25,7 +28,7 @@ class ClipDataset:
         self.manifest = load_manifest(path)
         self.folder = Path(self.manifest["_path"]).parent
         self.fields = clipfmt.normalize_fields(fields)
-        self.frames = dict(frames or {})
+        self.frames = clipfmt.check_frames(frames)
         self.index = load_index(self.manifest)
         self._reader = RangeReader()
         shard_col = self.index.column("shard").to_pylist()
@@ -72,8 +75,9 @@ class ClipDataset:
         members = self.read_members(i)
         try:
             return clipfmt.decode_clip(members, fields=self.fields, frames=self.frames)
-        except (ValueError, KeyError, OSError) as e:
-            raise GwdataError(f"clip {self.keys[i]} cannot be decoded ({type(e).__name__}: {e})",
+        except (ValueError, KeyError, OSError, zipfile.BadZipFile, cv2.error) as e:
+            raise GwdataError(f"clip {self.keys[i]} cannot be decoded ({type(e).__name__}: {e}); "
+                              "run gwdata manifest verify on this dataset",
                               self._shard_paths[self._shard_codes[i]]) from None
 
     def __iter__(self):

@@ -267,8 +267,8 @@ def extrinsic_to_pose_encoding(T_cam_world, K, image_hw) -> np.ndarray:
     K = np.asarray(K, dtype=np.float64)
     H, W = float(image_hw[0]), float(image_hw[1])
     q = matrix_to_quat_xyzw(T[..., :3, :3])
-    fov_h = 2 * np.arctan((H / 2) / K[..., 1, 1])
-    fov_w = 2 * np.arctan((W / 2) / K[..., 0, 0])
+    fov_h = 2 * _atan((H / 2) / K[..., 1, 1])
+    fov_w = 2 * _atan((W / 2) / K[..., 0, 0])
     return np.concatenate([T[..., :3, 3], q, fov_h[..., None], fov_w[..., None]], axis=-1)
 
 
@@ -293,10 +293,17 @@ def pose_encoding_to_extrinsic(enc, image_hw):
 # SE(2) trajectories (NAVSIM convention) and ego motion
 
 
+# numpy's SIMD sin/cos/arctan2 loops can round the same input differently depending on an array's memory
+# alignment, which broke byte-identical reruns at the 1e-16 level; headings and FoVs (a handful per clip) go
+# through libm's scalar functions instead.
+_atan2 = np.vectorize(math.atan2, otypes=[np.float64])
+_atan = np.vectorize(math.atan, otypes=[np.float64])
+
+
 def wrap_angle(a):
-    """Wrap angles to (-pi, pi]."""
+    """Wrap angles to (-pi, pi] (exact modular arithmetic: no trigonometric round trip)."""
     a = np.asarray(a, dtype=np.float64)
-    w = np.arctan2(np.sin(a), np.cos(a))
+    w = np.pi - np.mod(np.pi - a, 2 * np.pi)
     return np.where(w <= -np.pi, w + 2 * np.pi, w)
 
 
@@ -313,9 +320,9 @@ def yaw_of(T_world_ego, convention: str = "zyx") -> np.ndarray:
     """
     T = np.asarray(T_world_ego, dtype=np.float64)
     if convention == "zyx":
-        return np.arctan2(T[..., 1, 0], T[..., 0, 0])
+        return _atan2(T[..., 1, 0], T[..., 0, 0])
     if convention == "pyquaternion":
-        return np.arctan2(-T[..., 0, 1], T[..., 0, 0])
+        return _atan2(-T[..., 0, 1], T[..., 0, 0])
     raise ValueError(f"unknown heading convention {convention!r}; known: {HEADING_CONVENTIONS}")
 
 

@@ -211,6 +211,9 @@ def merge_manifests(paths, out_folder) -> dict:
     parts = [load_manifest(p) for p in paths]
     if not parts:
         raise GwdataError("nothing to merge")
+    for m in parts:
+        if Path(m["_path"]).parent == out_folder:
+            raise GwdataError("--out is one of the folders being merged; merge into a new folder", out_folder)
     problems = [msg for m in parts for msg in verify_checksums(m)]
     if problems:
         raise GwdataError("checksum mismatch: " + "; ".join(problems))

@@ -159,3 +159,11 @@ def test_corrupt_member_names_shard_and_clip(tmp_path):
     shard.write_bytes(bytes(data))
     with pytest.raises(GwdataError, match=r"toy-train-000000\.tar: clip toy_00001 cannot be decoded"):
         gwdata.open_dataset(tmp_path)[1]
+
+
+def test_frames_argument_is_checked_at_open(tmp_path):
+    write_toy_dataset(tmp_path, n_clips=1)
+    for bad in ({"images": "foo"}, {"images": "12"}, {"image": "obs"}, {"trajectory": "obs"}):
+        with pytest.raises(ValueError):
+            gwdata.open_dataset(tmp_path, frames=bad)
+    assert gwdata.open_dataset(tmp_path, frames={"images": [0, 3]})[0]["images"].shape[0] == 2

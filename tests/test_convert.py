@@ -281,3 +281,29 @@ def test_partitions_need_their_own_folder_and_may_be_empty(raw, tmp_path):
     assert s.scenes == 0 and gwdata.open_dataset(empty).manifest["totals"]["clips"] == 0
     merged = merge_manifests([out, empty], tmp_path / "m")
     assert merged["totals"]["clips"] == len(gwdata.open_dataset(out))
+
+
+def test_retry_failed_refuses_changed_options(raw, tmp_path):
+    out = tmp_path / "o"
+    convert("toy", str(raw), out, OPTS, {"split": None}, workers=1, progress=False, limit_scenes=1)
+    with pytest.raises(GwdataError, match="--retry-failed only retries failed scenes"):
+        convert("toy", str(raw), out, ClipOptions(width=84), {"split": None}, retry_failed=True, progress=False,
+                limit_scenes=1)
+    assert (out / "manifest.json").exists()  # the good dataset is untouched
+
+
+def test_every_scene_failing_prints_each_error_and_exits_1(raw, tmp_path):
+    root = _copy_raw(raw, tmp_path / "raw")
+    for scene in ("scene-0", "scene-1", "scene-2"):
+        (root / scene / "lidar" / "0.npy").write_bytes(b"")
+    shutil.rmtree(root / "scene-short")
+    r = subprocess.run(_cli(root, tmp_path / "out"), capture_output=True, text=True)
+    assert r.returncode == 1, r.stderr
+    assert r.stdout.count("error: scene-") == 3 and r.stdout.count("file is empty") == 3
+    assert "no dataset written" in r.stdout and not (tmp_path / "out" / "manifest.json").exists()
+    assert len((tmp_path / "out" / "failures.jsonl").read_text().splitlines()) == 3
+
+
+def test_size_and_native_res_exclude_each_other():
+    with pytest.raises(ValueError, match="exclude each other"):
+        ClipOptions(size=(518, 294), native_res=True)

@@ -123,3 +123,9 @@ def test_bad_manifest_errors_name_the_file(tmp_path):
     (tmp_path / "manifest.json").write_text('{"schema_version": "other"}')
     with pytest.raises(GwdataError, match="not a gwdata.manifest/1"):
         mf.load_manifest(tmp_path)
+
+
+def test_merge_refuses_to_write_into_an_input(tmp_path):
+    write_toy_dataset(tmp_path / "p0", n_clips=2)
+    with pytest.raises(GwdataError, match="one of the folders being merged"):
+        mf.merge_manifests([tmp_path / "p0"], tmp_path / "p0")

@@ -7,6 +7,7 @@ ego pose, so the runner's time-aware projection chain is exercised).
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
@@ -15,7 +16,8 @@ import numpy as np
 
 from gwdata.errors import BadInput, SkipScene
 from gwdata.sources import register
-from gwdata.sources.base import AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo
+from gwdata.sources.base import (AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo,
+                                read_bytes)
 
 LIDAR_DELAY_S = 0.03
 T_EGO_LIDAR = np.array([[0.0, 1, 0, 0.9], [-1, 0, 0, 0], [0, 0, 1, 1.8], [0, 0, 0, 1]])  # x right, y forward
@@ -82,7 +84,8 @@ class ToySource(Source):
 
     @classmethod
     def read_points(cls, path):
+        data = read_bytes(path)  # missing or empty files are named by the shared reader
         try:
-            return np.load(path, allow_pickle=False).astype(np.float64)
-        except (OSError, ValueError) as e:
+            return np.load(io.BytesIO(data), allow_pickle=False).astype(np.float64)
+        except (OSError, ValueError, EOFError) as e:
             raise BadInput(f"point cloud cannot be read ({e})", path) from None

@@ -186,11 +186,14 @@ def read_bytes(path) -> bytes:
     """A raw input file's bytes; a missing or unreadable file raises BadInput naming it."""
     try:
         with open(path, "rb") as f:
-            return f.read()
+            data = f.read()
     except FileNotFoundError:
         raise BadInput("file is missing", path) from None
     except OSError as e:
         raise BadInput(f"cannot be read ({e.strerror})", path) from None
+    if not data:
+        raise BadInput("file is empty (a truncated download?)", path)
+    return data
 
 
 def fill_motion_from_poses(frames: list) -> None:

@@ -497,9 +497,10 @@ class NuScenesSource(Source):
         if version:
             return str(version)
         found = sorted(p.name for p in Path(self.root).glob("v1.0-*") if p.is_dir())
-        if len(found) != 1:
-            raise GwdataError(f"pass --version ({', '.join(VERSIONS)}); found table folders: "
-                              f"{', '.join(found) or 'none'}", self.root)
+        if not found:
+            raise GwdataError("no v1.0-* table folder under the root (is this a nuScenes dataroot?)", self.root)
+        if len(found) > 1:
+            raise GwdataError(f"several table folders ({', '.join(found)}): pass --version", self.root)
         return found[0]
 
     def _resolve_can(self, can_bus):
