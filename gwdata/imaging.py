@@ -39,8 +39,8 @@ def plan_output(K, native_hw, width: int = DEFAULT_WIDTH, size=None, native: boo
     Args:
         K: (3, 3) native (pinhole, undistorted) intrinsics.
         native_hw: native (H, W).
-        width: output width (default 518); the height is the multiple of 14 nearest to width / aspect of the
-            principal-point-centred crop.
+        width: output width (default 518); the height is the multiple of 14 nearest to width / the native
+            image's aspect ratio (the crop about the principal point then takes that aspect).
         size: (W, H) fixed output size for every source: crop to that aspect ratio about the principal point,
             then resize (overrides ``width``).
         native: keep the native pixel grid: only the centring crop, no resampling.
@@ -60,8 +60,10 @@ def plan_output(K, native_hw, width: int = DEFAULT_WIDTH, size=None, native: boo
         if size is not None:
             out_w, out_h = int(size[0]), int(size[1])
         else:
+            # from the native image's aspect, not the centred crop's: every camera of a source (whatever its
+            # principal point) then gets the same output size and can share a batch
             out_w = int(width)
-            out_h = max(PATCH, int(round(out_w * hc / wc / PATCH)) * PATCH)
+            out_h = max(PATCH, int(round(out_w * H / W / PATCH)) * PATCH)
         aspect = out_w / out_h
         if wc / hc > aspect:
             x0, wc = _centred_crop(cx, W, hc * aspect)

@@ -363,6 +363,8 @@ def test_cli_all_cameras_with_sweeps(raw, world, tmp_path):
         assert n > 1000 and np.median(err) < 0.05, (cam, np.median(err))
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["options"]["source"]["lidar_sweeps"] == 1
+    # every camera (CAM_BACK has another K and principal point) gets one output size: they share a batch
+    assert manifest["clip_format"]["image_hw"] == [294, 518]
 
 
 def test_sweeps_are_nearest_with_own_poses(raw):
