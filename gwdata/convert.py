@@ -278,9 +278,10 @@ def _claim_folder(work: Path, header: dict, partition, overwrite: bool):
     path = work / "job.json"
     theirs = _load_json(path)
     if theirs is not None and theirs != mine and not overwrite:
-        raise GwdataError(f"this folder already holds {theirs['source']}/{theirs['split']} partition "
-                          f"{theirs['partition'] or 'all'}; give each job (each --partition) its own --out, "
-                          "or pass --overwrite", work.parent)
+        part = f"partition {theirs['partition']}" if theirs["partition"] else "all scenes (no partition)"
+        raise GwdataError(f"this folder already holds a conversion of {theirs['source']}/{theirs['split']}, "
+                          f"{part}; give each job (each --partition) its own --out, or pass --overwrite",
+                          work.parent)
     write_json_atomic(path, mine)
 
 

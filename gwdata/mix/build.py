@@ -37,11 +37,12 @@ def check_formats(manifests, names) -> list:
     """Raise MixError naming every clip-format field the sources disagree on; return notes on soft fields."""
     fmts = [m.get("clip_format") or {} for m in manifests]
     problems = []
-    for name, f in zip(names, fmts):
+    for name, m, f in zip(names, manifests, fmts):
         bad = [k for k in FORMAT_KEYS if f.get(k) in (None, "mixed")]
         if "mixed" in f or bad:
-            problems.append(f"{name} has no single clip format ({', '.join(bad) or 'mixed'}); "
-                            f"reconvert it with one setting")
+            hint = "gwdata convert --size WxH" if "image_hw" in bad or "mixed" in f else "one setting"
+            problems.append(f"{name} ({m.get('_path', '?')}) has no single clip format ({', '.join(bad) or 'mixed'}); "
+                            f"reconvert it with {hint}")
     if problems:
         raise MixError("; ".join(problems))
     for k in FORMAT_KEYS:

@@ -226,8 +226,8 @@ def _stems(folder, ext) -> dict:
 def _calibration(candidates, scene_dir, where):
     """(path, SensorCalibration of CS_FRONT) from the first candidate JSON that is a SampleCalibration."""
     if not candidates:
-        raise SkipScene(f"no calibration JSON for {scene_dir} (looked for calibration/{scene_dir}/*.json, "
-                        f"calibration/{scene_dir}.json or one shared calibration/*.json)", where)
+        raise BadInput(f"no calibration JSON for {scene_dir} (looked for calibration/{scene_dir}/*.json, "
+                       f"calibration/{scene_dir}.json or one shared calibration/*.json)", where)
     errors = []
     for path in candidates:
         try:
