@@ -60,7 +60,7 @@ class Summary:
                f"{self.skipped} skipped, {self.failed} failed)",
                *(f"skipped scene: {s}" for s in self.scene_skips[:10]),
                f"clips: {self.clips} in the manifest; {self.frames} source frames processed this run "
-               f"({fps:.1f} frames/s)"]
+               f"({fps:.1f} frames/s overall, start-up and packing included)"]
         if self.future_unavailable:
             out.append(f"clips with some future frame unavailable (flagged in meta): {self.future_unavailable}")
         for reason, n in sorted(self.clip_skips.items()):
@@ -231,7 +231,8 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
             for p in (work / sub).iterdir():
                 p.unlink()
     done = {t.scene: _done_ok(work, t.scene, header) for t in tasks}
-    stale = [t.scene for t in tasks if done[t.scene] is None and (work / "done" / f"{_scene_file(t.scene)}.json").exists()]
+    stale = [t.scene for t in tasks
+             if done[t.scene] is None and (work / "done" / f"{_scene_file(t.scene)}.json").exists()]
     if retry_failed and stale:
         raise GwdataError(f"{len(stale)} finished scenes were converted with other options or another converter "
                           f"version (e.g. {stale[0]}); --retry-failed only retries failed scenes: drop it to "
