@@ -22,6 +22,7 @@ from gwdata.convert import convert
 from gwdata.sources import dgp
 from gwdata.sources.base import SceneTask
 from gwdata.sources.paralleldomain import ParallelDomainSource
+from tests.dgp_checks import assert_half_second_chains
 from gwdata.synth.dgp_writer import (SKY_DEPTH, T_world_egobox, box_origin_motion, camera_from_clip,
                                      write_paralleldomain)
 
@@ -155,19 +156,8 @@ def test_10hz_scene_gives_half_second_steps_from_timestamps_and_from_stems(raw, 
     _, info = raw
     by_scene = _by_scene(converted[0])
     for name, source in ((A, "timestamp"), (B, "stem")):
-        s = info[name]
-        assert s["time_source"] == source
-        starts = []
-        for c in by_scene[name]:
-            m = c["meta"]
-            assert m["time_source"] == source
-            i0 = s["stems"].index(m["frame_tokens"][0])
-            starts.append(i0)
-            assert m["frame_tokens"] == s["stems"][i0:i0 + 40:5]  # every fifth 10 Hz frame
-            assert m["timestamps_us"] == s["timestamps_us"][i0:i0 + 40:5]
-            assert np.all(np.diff(m["timestamps_us"]) == 500_000)
-        # every frame that has 7 more frames at 0.5 s after it starts exactly one clip, whatever its phase
-        assert sorted(starts) == list(range(len(s["stems"]) - 35))
+        assert info[name]["time_source"] == source
+        assert_half_second_chains(by_scene[name], info[name], source, step=5)  # every fifth 10 Hz frame
     assert by_scene[A][0]["meta"]["timestamps_us"][0] == 1675829175834000  # RFC 3339 -> Unix us
     assert by_scene[B][0]["meta"]["timestamps_us"][0] == 50_000           # stem 005 = 0.05 s
     assert by_scene[C][0]["meta"]["split"] == "val"

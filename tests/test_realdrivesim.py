@@ -17,6 +17,7 @@ import gwdata
 from cli import cli
 from gwdata import clip as clipfmt
 from gwdata import geometry
+from tests.dgp_checks import assert_half_second_chains
 from gwdata.assembly import ClipOptions
 from gwdata.convert import convert
 from gwdata.sources.realdrivesim import RealDriveSimSource, discover
@@ -124,18 +125,8 @@ def test_timing_from_timestamps_and_from_stems(raw, converted):
     by_scene = _by_scene(converted[0])
     for name, source, step in ((POSED, "timestamp", 1), (NO_JSON, "stem", 1), (NO_POSE, "stem", 1),
                                (TEN_HZ, "stem", 5)):
-        s = info[name]
-        assert s["time_source"] == source
-        starts = []
-        for c in by_scene[name]:
-            m = c["meta"]
-            assert m["time_source"] == source
-            i0 = s["stems"].index(m["frame_tokens"][0])
-            starts.append(i0)
-            assert m["frame_tokens"] == s["stems"][i0:i0 + 8 * step:step]
-            assert m["timestamps_us"] == s["timestamps_us"][i0:i0 + 8 * step:step]
-            assert np.all(np.diff(m["timestamps_us"]) == 500_000)
-        assert sorted(starts) == list(range(len(s["stems"]) - 7 * step))  # every frame with room starts a clip
+        assert info[name]["time_source"] == source
+        assert_half_second_chains(by_scene[name], info[name], source, step=step)
     assert by_scene[NO_JSON][0]["meta"]["timestamps_us"][0] == 250_000  # stem 025 = 0.25 s
     assert by_scene[TEN_HZ][0]["meta"]["frame_tokens"][:2] == ["000000000000000025", "000000000000000075"]
 
