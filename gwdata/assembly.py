@@ -129,6 +129,7 @@ class StreamAssembler:
         self.examples = {}
         self.future_unavailable = 0
         self.frames_processed = 0
+        self.requested, self.emitted = set(), set()
         self._cache = {}
         self._pose_valid = {}
         self._undistort = imaging.Undistorter()
@@ -305,9 +306,15 @@ class StreamAssembler:
         self.examples.setdefault(reason, example)
 
     def clips(self, want_tokens=None):
-        """Yield encoded clips (ordered member dicts) of this stream."""
+        """Yield encoded clips (ordered member dicts) of this stream.
+
+        With ``want_tokens``, only clips whose current frame is one of them; ``requested`` then holds the wanted
+        tokens this stream has and ``emitted`` those that became a clip's current frame.
+        """
         o = self.opts
         F = o.n_frames
+        if want_tokens is not None:
+            self.requested = {f.token for f in self.frames if f.token in want_tokens}
         for seg in select_frames(self._times, o.step_s):
             if len(seg) < F:
                 self._skip("chain of frames shorter than a clip", f"{self.scene}/{self.camera}: {len(seg)} "
@@ -323,6 +330,7 @@ class StreamAssembler:
                     continue
                 clip = self._clip(idx, c)
                 if clip is not None:
+                    self.emitted.add(token)
                     yield clip
 
     def _clip(self, idx: list, c: int):

@@ -51,6 +51,7 @@ class Summary:
     clip_skips: Counter = field(default_factory=Counter)
     skip_examples: dict = field(default_factory=dict)
     scene_skips: list = field(default_factory=list)
+    filter_line: str = ""
     errors: list = field(default_factory=list)
     manifest: dict = None
 
@@ -61,6 +62,8 @@ class Summary:
                *(f"skipped scene: {s}" for s in self.scene_skips[:10]),
                f"clips: {self.clips} in the manifest; {self.frames} source frames processed this run "
                f"({fps:.1f} frames/s overall, start-up and packing included)"]
+        if self.filter_line:
+            out.append(self.filter_line)
         if self.future_unavailable:
             out.append(f"clips with some future frame unavailable (flagged in meta): {self.future_unavailable}")
         for reason, n in sorted(self.clip_skips.items()):
@@ -105,6 +108,7 @@ def convert_scene(job: dict) -> dict:
         header = dict(job["header"], split=scene.split or job["header"]["split"], time_source=scene.time_source)
         writer = TarClipWriter(part)
         skips, examples, frames, fut_missing = Counter(), {}, 0, 0
+        requested, emitted = set(), set()
         for camera in sorted(scene.streams):
             asm = StreamAssembler(cls, scene.scene, camera, scene.streams[camera], opts, header)
             for members in asm.clips(scene.want_tokens):
@@ -114,6 +118,8 @@ def convert_scene(job: dict) -> dict:
                 examples.setdefault(k, v)
             frames += asm.frames_processed
             fut_missing += asm.future_unavailable
+            requested |= asm.requested
+            emitted |= asm.emitted
         stage = "write"
         if writer.clips == 0:
             writer.abort()
@@ -127,6 +133,8 @@ def convert_scene(job: dict) -> dict:
             digest = writer.close()
             writer = None
             part_info = dict(status="done", clips=n, part=f"parts/{name}.tar", sha256=digest)
+        if scene.want_tokens is not None:
+            part_info["filter"] = {"requested": sorted(requested), "emitted": sorted(emitted)}
         return _finish_scene(work, name, job, task, part_info, skips=skips, examples=examples, frames=frames,
                              future_unavailable=fut_missing, notes=scene.notes)
     except SkipScene as e:
@@ -268,8 +276,30 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
         else:
             err = _load_json(work / "failed" / f"{_scene_file(t.scene)}.json") or {}
             summary.errors.append(f"{t.scene} [{err.get('stage', '?')}]: {err.get('error', 'not converted')}")
+    _report_filter(out, src.wanted_tokens(), [done.get(t.scene) for t in tasks], summary,
+                   complete=not (part_spec or limit_scenes))
     summary.seconds = time.monotonic() - t_start
     return summary
+
+
+def _report_filter(out: Path, wanted, records, summary, complete: bool):
+    """With a scene filter, list the wanted tokens that produced no clip in OUT/filter_missing.txt.
+
+    A token is missing when its log was converted but no clip could have it as current frame (a gap, missing
+    observed sensors, too close to the log's start), or, on a complete run, when no converted log holds it.
+    """
+    if wanted is None:
+        return
+    requested, emitted = set(), set()
+    for rec in records:
+        if rec and "filter" in rec:
+            requested.update(rec["filter"]["requested"])
+            emitted.update(rec["filter"]["emitted"])
+    missing = sorted((set(wanted) if complete else requested) - emitted)
+    write_bytes_atomic(out / "filter_missing.txt", "".join(f"{t}\n" for t in missing).encode())
+    summary.filter_line = (f"scene filter: {len(emitted)} of {len(wanted) if complete else len(requested)} wanted "
+                           f"tokens produced a clip; the other {len(missing)} are listed in "
+                           f"{out / 'filter_missing.txt'}")
 
 
 def _claim_folder(work: Path, header: dict, partition, overwrite: bool):

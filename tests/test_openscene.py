@@ -419,7 +419,7 @@ def test_scene_filter_yaml_via_cli(raw, tmp_path):
     from cli import cli
     root, logs = raw
     a, g = logs[LOG_A].tokens, logs[LOG_GAP].tokens
-    want = [a[3], a[5], g[12], "ffffffffffffffff"]
+    want = [a[3], a[5], g[12], a[1], "ffffffffffffffff"]  # a[1] has too little history to be a current frame
     filt = write_scene_filter(tmp_path / "navmini.yaml", tokens=want, log_names=[LOG_A, LOG_GAP])
     out = tmp_path / "out"
     res = CliRunner().invoke(cli, ["convert", "openscene", "--root", str(root), "--out", str(out), "--split", "mini",
@@ -433,6 +433,9 @@ def test_scene_filter_yaml_via_cli(raw, tmp_path):
     keys = {ds[i]["meta"]["key"] for i in range(len(ds))}
     assert f"{LOG_A.replace('.', '_')}_CAM_F0_{a[3]}" in keys
     assert ds.manifest["scenes"]["total"] == 2  # log_names restrict the logs
+    # the wanted tokens that made no clip are listed, so NAVSIM scenes can be checked off one by one
+    assert sorted((out / "filter_missing.txt").read_text().split()) == sorted([a[1], "ffffffffffffffff"])
+    assert "3 of 5 wanted tokens produced a clip" in res.output
 
 
 def test_scene_filter_token_list(raw, tmp_path):

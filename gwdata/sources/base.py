@@ -121,6 +121,10 @@ class Source:
         """The split recorded in the manifest (default: the --split option, else 'all')."""
         return self.options.get("split") or "all"
 
+    def wanted_tokens(self):
+        """The current-frame tokens a scene filter asks for (None: no filter); the runner reports the misses."""
+        return None
+
     def startup_notes(self) -> list:
         """Lines to print when a conversion starts (e.g. which pose source a release has)."""
         return []

@@ -428,6 +428,9 @@ class OpenSceneSource(Source):
     def split_name(self) -> str:
         return self.split
 
+    def wanted_tokens(self):
+        return None if self.scene_filter is None else self.scene_filter.tokens
+
     def content_options(self) -> dict:
         return {"split": self.split, "cameras": list(self.cameras),
                 "scene_filter": None if self.scene_filter is None else self.scene_filter.digest}
