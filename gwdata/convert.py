@@ -177,14 +177,15 @@ def _load_json(path: Path):
         return None
 
 
-def _done_ok(work: Path, scene: str, header: dict, verify: bool = True):
+def _done_ok(work: Path, scene: str, header: dict):
+    """The scene's done record when it matches this job's options and its part file is intact, else None."""
     rec = _load_json(work / "done" / f"{_scene_file(scene)}.json")
     if rec is None or rec.get("options_hash") != header["options_hash"] or \
             rec.get("converter_version") != header["converter"]["version"]:
         return None
     if rec["status"] == "done":
         p = work / rec["part"]
-        if not p.exists() or (verify and file_sha256(p) != rec["sha256"]):
+        if not p.exists() or file_sha256(p) != rec["sha256"]:
             return None
     return rec
 

@@ -497,16 +497,25 @@ def _task(log):
                                               "split": "mini"})
 
 
-def test_intrinsics_checked_against_image_size(raw, tmp_path):
+def _edited_task(raw, tmp_path, edit):
+    """A task for a copy of LOG_A's pickle after ``edit(frames)``, reading the original blobs."""
     root, logs = raw
     log = logs[LOG_A]
     frames = pickle.loads(Path(log.pickle).read_bytes())
-    for f in frames:  # full-resolution K with the 0.2-scale images: principal point (960, 560) is outside 384x216
-        f["cams"]["CAM_F0"]["cam_intrinsic"] = np.array([[1545.0, 0, 960], [0, 1545, 560], [0, 0, 1]])
+    edit(frames)
     p = tmp_path / f"{log.name}.pkl"
     p.write_bytes(pickle.dumps(frames))
-    task = SceneTask(scene=log.name, payload={"pickle": str(p), "blobs": str(root / "sensor_blobs" / "mini"),
+    return SceneTask(scene=log.name, payload={"pickle": str(p), "blobs": str(root / "sensor_blobs" / "mini"),
                                               "split": "mini"})
+
+
+def test_intrinsics_checked_against_image_size(raw, tmp_path):
+    log = raw[1][LOG_A]
+
+    def full_res_K(frames):  # full-resolution K with the 0.2-scale images: (960, 560) is outside 384x216
+        for f in frames:
+            f["cams"]["CAM_F0"]["cam_intrinsic"] = np.array([[1545.0, 0, 960], [0, 1545, 560], [0, 0, 1]])
+    task = _edited_task(raw, tmp_path, full_res_K)
     with pytest.raises(BadInput, match="principal point"):
         osrc.OpenSceneSource.load_scene(task, _opts())
     data = osrc.OpenSceneSource.load_scene(_task(log), _opts())
@@ -517,14 +526,8 @@ def test_intrinsics_checked_against_image_size(raw, tmp_path):
 
 
 def test_lidar2ego_must_be_identity(raw, tmp_path):
-    root, logs = raw
-    log = logs[LOG_A]
-    frames = pickle.loads(Path(log.pickle).read_bytes())
-    frames[2]["lidar2ego_translation"] = np.array([1.3, 0.0, 1.85])
-    p = tmp_path / f"{log.name}.pkl"
-    p.write_bytes(pickle.dumps(frames))
-    task = SceneTask(scene=log.name, payload={"pickle": str(p), "blobs": str(root / "sensor_blobs" / "mini"),
-                                              "split": "mini"})
+    task = _edited_task(raw, tmp_path,
+                        lambda frames: frames[2].__setitem__("lidar2ego_translation", np.array([1.3, 0.0, 1.85])))
     with pytest.raises(BadInput, match="frame 2.*lidar2ego"):
         osrc.OpenSceneSource.load_scene(task, _opts())
 

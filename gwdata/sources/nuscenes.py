@@ -419,35 +419,35 @@ def _can_messages(can_root, scene: str, message: str):
     return utime, msgs
 
 
+def _can_values(can_root, scene: str, message: str, fields: str, times_us, notes: list, extract):
+    """One CAN message's values ``extract(msg)`` interpolated to ``times_us`` (N, k), or None (with a note) when
+    the scene has no such messages; a message lacking ``fields`` is BadInput naming the file."""
+    utime, msgs = _can_messages(can_root, scene, message)
+    if utime is None:
+        notes.append(f"CAN {message}: {msgs}")
+        return None
+    try:
+        vals = np.array([extract(m) for m in msgs], np.float64)
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise BadInput(f"CAN {message} message lacks {fields} ({type(e).__name__}: {e})",
+                       os.path.join(can_root, "can_bus", f"{scene}_{message}.json")) from None
+    return interpolate_messages(utime, vals, times_us)
+
+
 def can_signals(can_root, scene: str, times_us) -> tuple:
     """CAN-derived ego signals at the given times: ({name: (N,) float64 NaN where unknown}, notes)."""
     n = len(times_us)
     sig = {k: np.full(n, np.nan) for k in ("vx", "vy", "ax", "ay", "yaw_rate", "steering")}
     notes = []
-    utime, msgs = _can_messages(can_root, scene, "pose")
-    if utime is None:
-        notes.append(f"CAN pose: {msgs}")
-    else:
-        path = os.path.join(can_root, "can_bus", f"{scene}_pose.json")
-        try:
-            vals = np.array([[m["vel"][0], m["vel"][1], m["accel"][0], m["accel"][1], m["rotation_rate"][2]]
-                             for m in msgs], np.float64)
-        except (KeyError, IndexError, TypeError, ValueError) as e:
-            raise BadInput(f"CAN pose message lacks vel/accel/rotation_rate ({type(e).__name__}: {e})", path) \
-                from None
-        v = interpolate_messages(utime, vals, times_us)
+    pose = _can_values(can_root, scene, "pose", "vel/accel/rotation_rate", times_us, notes,
+                       lambda m: [m["vel"][0], m["vel"][1], m["accel"][0], m["accel"][1], m["rotation_rate"][2]])
+    if pose is not None:
         for j, k in enumerate(("vx", "vy", "ax", "ay", "yaw_rate")):
-            sig[k] = v[:, j]
-    utime, msgs = _can_messages(can_root, scene, "steeranglefeedback")
-    if utime is None:
-        notes.append(f"CAN steering: {msgs}")
-    else:
-        path = os.path.join(can_root, "can_bus", f"{scene}_steeranglefeedback.json")
-        try:
-            vals = np.array([[float(m["value"])] for m in msgs])
-        except (KeyError, TypeError, ValueError) as e:
-            raise BadInput(f"CAN steeranglefeedback message lacks value ({type(e).__name__}: {e})", path) from None
-        sig["steering"] = interpolate_messages(utime, vals, times_us)[:, 0]
+            sig[k] = pose[:, j]
+    steer = _can_values(can_root, scene, "steeranglefeedback", "value", times_us, notes,
+                        lambda m: [float(m["value"])])
+    if steer is not None:
+        sig["steering"] = steer[:, 0]
     return sig, notes
 
 
