@@ -533,7 +533,7 @@ def test_spawned_workers_and_no_torch_on_import(mix_path):
     import subprocess
     import sys
 
-    code = "import sys, gwdata.mix, gwdata.mix_command; assert 'torch' not in sys.modules"
+    code = "import sys, gwdata.mix, gwdata.commands.mix; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
     ds = M.MixDataset(mix_path, fields=["meta"], batch_size=4)
     want = [[m["key"] for m in ds.batch_at(b)["meta"]] for b in range(3)]

@@ -1,4 +1,4 @@
-"""``gwdata mix``: write a mix manifest and print its plan (registered in cli.py with ``cli.add_command(mix)``)."""
+"""``gwdata mix``: write a mix manifest and print its plan (registered in gwdata.commands)."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def mix(manifests, ratio, out, seed, epoch_clips, epoch_source, split):
     MANIFESTS are dataset folders or their manifest.json files. Every prefix of every epoch holds each source
     within one clip of its weight; small sources repeat with a fresh order per pass.
     """
-    from . import mix as mixlib
+    from .. import mix as mixlib
 
     # build_mix checks the options (e.g. --epoch-clips with --epoch-source); its MixError (a GwdataError) reaches
     # the cli group, which prints it as one line with exit code 2

@@ -1,0 +1,103 @@
+"""``gwdata convert SOURCE``: one subcommand per registered source, sharing one set of clip options."""
+
+from __future__ import annotations
+
+import functools
+import sys
+
+import click
+
+from ..errors import GwdataError
+
+def _size(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        w, h = (int(x) for x in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter("want WxH, e.g. 518x294") from None
+    if w < 14 or h < 14:
+        raise click.BadParameter("width and height must be at least 14 (one ViT patch)")
+    return (w, h)
+
+
+COMMON_CONVERT_OPTIONS = [
+    click.Option(["--root"], required=True, type=click.Path(exists=True, file_okay=False),
+                 help="Raw dataset root."),
+    click.Option(["--out"], required=True, type=click.Path(file_okay=False), help="Output dataset folder."),
+    click.Option(["--split"], default=None, help="Split / version to convert (source-specific default)."),
+    click.Option(["--cameras"], default=None, help="Camera name, comma-separated list, or 'all'."),
+    click.Option(["--obs-frames"], default=4, show_default=True, type=click.IntRange(1), help="Observed frames."),
+    click.Option(["--future-frames"], default=4, show_default=True, type=click.IntRange(0),
+                 help="Future-depth target frames."),
+    click.Option(["--step"], default=0.5, show_default=True, type=float, help="Seconds between clip frames."),
+    click.Option(["--stride"], default=1, show_default=True, type=click.IntRange(1),
+                 help="Frames between clip starts."),
+    click.Option(["--width"], default=518, show_default=True, type=click.IntRange(14),
+                 help="Output width; height is the multiple of 14 nearest the source aspect."),
+    click.Option(["--size"], default=None, callback=_size,
+                 help="One fixed output size WxH for every source (crop about the principal point, resize)."),
+    click.Option(["--native-res"], is_flag=True, help="Keep native resolution (only the centring crop)."),
+    click.Option(["--max-depth"], default=150.0, show_default=True, type=float, help="Far depth cap, metres."),
+    click.Option(["--min-depth"], default=1.0, show_default=True, type=float, help="Near LiDAR cut, metres."),
+    click.Option(["--require-trajectory"], is_flag=True, help="Drop clips without a full future trajectory."),
+    click.Option(["--limit-scenes"], default=None, type=click.IntRange(1), help="Convert only N scenes."),
+    click.Option(["--workers"], default=None, type=click.IntRange(1), help="Worker processes (default: all cores)."),
+    click.Option(["--overwrite"], is_flag=True, help="Redo every scene, ignoring done records."),
+    click.Option(["--retry-failed"], is_flag=True, help="Redo only the scenes that failed last time."),
+    click.Option(["--partition"], default=None, help="Convert the deterministic share i/n of the scenes."),
+    click.Option(["--shard-clips"], default=1000, show_default=True, type=click.IntRange(1),
+                 help="Clips per shard at most."),
+    click.Option(["--shard-bytes"], default=1 << 30, show_default=True, type=click.IntRange(1),
+                 help="Bytes per shard, about."),
+    click.Option(["--no-progress"], is_flag=True, help="No progress bar."),
+]
+_COMMON_NAMES = {o.name for o in COMMON_CONVERT_OPTIONS}
+
+
+def _run_convert(source_name, **kw):
+    from gwdata.assembly import ClipOptions
+    from gwdata.convert import convert
+
+    clip_options = ClipOptions(n_obs=kw["obs_frames"], n_fut=kw["future_frames"], step_s=kw["step"],
+                               stride=kw["stride"], width=kw["width"], size=kw["size"], native_res=kw["native_res"],
+                               min_depth=kw["min_depth"], max_depth=kw["max_depth"],
+                               require_trajectory=kw["require_trajectory"])
+    source_options = {"split": kw["split"], "cameras": kw["cameras"]}
+    source_options.update({k: v for k, v in kw.items() if k not in _COMMON_NAMES})
+    summary = convert(source_name, kw["root"], kw["out"], clip_options, source_options, workers=kw["workers"],
+                      overwrite=kw["overwrite"], retry_failed=kw["retry_failed"], partition=kw["partition"],
+                      limit_scenes=kw["limit_scenes"], max_shard_clips=kw["shard_clips"],
+                      max_shard_bytes=kw["shard_bytes"], progress=not kw["no_progress"], echo=click.echo)
+    for line in summary.lines():
+        click.echo(line)
+    if summary.manifest is not None:
+        click.echo(f"dataset: {kw['out']}/manifest.json")
+    else:
+        click.echo(f"no dataset written: no scene produced a clip; see {kw['out']}/failures.jsonl")
+    if summary.errors or summary.manifest is None:
+        sys.exit(1)
+
+
+class _ConvertGroup(click.Group):
+    """`gwdata convert SOURCE`: one subcommand per registered source, built from the registry."""
+
+    def list_commands(self, ctx):
+        from gwdata.sources import source_names
+        return source_names()
+
+    def get_command(self, ctx, name):
+        from gwdata.sources import get_source
+        try:
+            cls = get_source(name)
+        except GwdataError:
+            return None
+        cmd = click.Command(name, callback=functools.partial(_run_convert, name),
+                            params=list(COMMON_CONVERT_OPTIONS) + list(cls.cli_options),
+                            help=f"Convert {cls.info.description or name} into gwdata clips.")
+        return cmd
+
+
+@click.group(cls=_ConvertGroup)
+def convert():
+    """Convert a raw dataset (read in its native layout) into sharded clips with a manifest."""
