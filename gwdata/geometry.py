@@ -373,17 +373,22 @@ def driving_command_from_trajectory(trajectory, lateral_threshold: float = 2.0,
     return out
 
 
-def ego_motion_from_poses(times_s, T_world_ego, i: int) -> dict:
+MAX_GAP_STEPS = 1.5  # a finite difference never spans an interval longer than this many stream steps
+
+
+def ego_motion_from_poses(times_s, T_world_ego, i: int, max_gap_s=None) -> dict:
     """Velocity, acceleration and yaw rate at frame ``i`` by finite differences of ego poses.
 
     Args:
         times_s: (N,) strictly increasing timestamps in seconds.
         T_world_ego: (N, 4, 4) float64 ego poses.
         i: frame at which to evaluate.
+        max_gap_s: longest interval a difference may span; None = MAX_GAP_STEPS x the median interval (the
+            stream's step). A longer interval is a gap (dropped frames, a missing pose): no stencil crosses it.
     Returns:
         dict with vx, vy, ax, ay (m/s, m/s^2, in frame i's ego axes) and yaw_rate (rad/s). Uses central
-        differences where both neighbours exist, one-sided otherwise; NaN when fewer than 2 (velocity, yaw rate)
-        or 3 (acceleration) poses exist.
+        differences where both neighbours exist within the gap limit, one-sided otherwise; NaN (unknown) when
+        no 2-point (velocity, yaw rate) or 3-point (acceleration) stencil without a gap touches frame i.
     """
     t = np.asarray(times_s, dtype=np.float64)
     T = np.asarray(T_world_ego, dtype=np.float64)
@@ -392,16 +397,22 @@ def ego_motion_from_poses(times_s, T_world_ego, i: int) -> dict:
     out = dict(vx=nan, vy=nan, ax=nan, ay=nan, yaw_rate=nan)
     if n < 2:
         return out
+    if max_gap_s is None:
+        max_gap_s = MAX_GAP_STEPS * float(np.median(np.diff(t)))
+    ok = np.diff(t) <= max_gap_s * (1 + 1e-9)  # ok[k]: the interval from frame k to k + 1 is no gap
     R_i_T = T[i, :3, :3].T
     pos = T[:, :3, 3]
     yaw = np.unwrap(yaw_of(T))
-    a, b = max(i - 1, 0), min(i + 1, n - 1)
-    v_world = (pos[b] - pos[a]) / (t[b] - t[a])
-    v = R_i_T @ v_world
-    out["vx"], out["vy"] = float(v[0]), float(v[1])
-    out["yaw_rate"] = float((yaw[b] - yaw[a]) / (t[b] - t[a]))
-    if n >= 3:
-        c = min(max(i, 1), n - 2)  # centre of a three-point stencil inside the sequence
+    before, after = i > 0 and ok[i - 1], i < n - 1 and ok[i]
+    if before or after:
+        a, b = (i - 1 if before else i), (i + 1 if after else i)
+        v_world = (pos[b] - pos[a]) / (t[b] - t[a])
+        v = R_i_T @ v_world
+        out["vx"], out["vy"] = float(v[0]), float(v[1])
+        out["yaw_rate"] = float((yaw[b] - yaw[a]) / (t[b] - t[a]))
+    # centre of a three-point stencil holding frame i: i itself, else the next, else the previous frame
+    c = next((c for c in (i, i + 1, i - 1) if 1 <= c <= n - 2 and ok[c - 1] and ok[c]), None)
+    if c is not None:
         t0, t1, t2 = t[c - 1], t[c], t[c + 1]
         p0, p1, p2 = pos[c - 1], pos[c], pos[c + 1]
         acc_world = 2 * ((p2 - p1) / (t2 - t1) - (p1 - p0) / (t1 - t0)) / (t2 - t0)

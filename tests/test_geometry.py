@@ -763,7 +763,7 @@ class TestEgoMotion:
         times = np.array([0.0, 0.1, 0.25, 0.3, 0.5, 0.55])
         poses = np.stack([_planar_pose(2 * t + 1.5 * t * t, 0.0, 0.0) for t in times])
         for i in range(1, 5):
-            m = g.ego_motion_from_poses(times, poses, i)
+            m = g.ego_motion_from_poses(times, poses, i, max_gap_s=0.2)  # uneven on purpose: no gap here
             assert m["ax"] == pytest.approx(3.0, abs=1e-9)
             assert m["ay"] == pytest.approx(0.0, abs=1e-12)
             # central difference of a quadratic over [t_{i-1}, t_{i+1}] = velocity at the midpoint
@@ -813,6 +813,55 @@ class TestEgoMotion:
         assert m["yaw_rate"] == pytest.approx(omega, abs=1e-9)
         assert m["ay"] == pytest.approx(-v * v / r, rel=1e-3)
         assert m["vx"] == pytest.approx(v, rel=1e-3)
+
+    def test_no_difference_spans_a_gap(self):
+        # 10 Hz with frames 4-6 dropped: the interval 3 -> 7 (0.4 s) is a gap above 1.5 x the 0.1 s step
+        times = np.array([0.0, 0.1, 0.2, 0.3, 0.7, 0.8, 0.9, 1.0])
+        # x = 2 t + 1.5 t^2: exact velocity 2 + 3 t, acceleration 3 (the stencils are exact for quadratics)
+        poses = np.stack([_planar_pose(2 * t + 1.5 * t * t, 0.0, 0.0) for t in times])
+        for i in (3, 4):  # the frames beside the gap: one-sided velocity, acceleration from the own side
+            m = g.ego_motion_from_poses(times, poses, i)
+            a, b = (2, 3) if i == 3 else (4, 5)
+            assert m["vx"] == pytest.approx(2 + 3 * (times[a] + times[b]) / 2, abs=1e-9)  # not the 0.4 s chord
+            assert m["ax"] == pytest.approx(3.0, abs=1e-6)
+        # with a pose-free jump the one-sided value would be absurd; check the 0.4 s chord is not used
+        jump = poses.copy()
+        jump[4:, 0, 3] += 50.0
+        for i in (3, 4):
+            m = g.ego_motion_from_poses(times, jump, i)
+            assert abs(m["vx"]) < 10 and abs(m["ax"]) < 10
+        # an isolated frame between two gaps: nothing can be differenced, every entry unknown
+        lone = np.array([0.0, 0.1, 0.2, 0.6, 1.0, 1.1, 1.2])
+        m = g.ego_motion_from_poses(lone, np.stack([_planar_pose(t, 0, 0) for t in lone]), 3)
+        assert all(math.isnan(m[k]) for k in ("vx", "vy", "ax", "ay", "yaw_rate"))
+        # the last frame, after a gap with one frame before it: velocity yes, acceleration unknown
+        edge = np.array([0.0, 0.1, 0.2, 0.6, 0.7])
+        m = g.ego_motion_from_poses(edge, np.stack([_planar_pose(t, 0, 0) for t in edge]), 4)
+        assert m["vx"] == pytest.approx(1.0) and math.isnan(m["ax"]) and math.isnan(m["ay"])
+
+    def test_fill_motion_leaves_gaps_unknown(self):
+        from gwdata.sources.base import FrameRecord, fill_motion_from_poses
+
+        # 2 Hz stream whose frame 3 has no pose and whose frames 6-7 were dropped
+        t_us = [0, 500_000, 1_000_000, 1_500_000, 2_000_000, 2_500_000, 4_000_000, 4_500_000, 5_000_000]
+        frames = [FrameRecord(str(k), t, None, np.eye(3), np.eye(4), _planar_pose(8 * t * 1e-6, 0, 0))
+                  for k, t in enumerate(t_us)]
+        frames[3].T_world_ego = None
+        fill_motion_from_poses(frames)
+        s = [f.signals for f in frames]
+        assert s[0]["vx"] == pytest.approx(8.0) and s[1]["vx"] == pytest.approx(8.0)
+        assert all(math.isnan(s[3][k]) for k in ("vx", "ax", "yaw_rate"))  # no pose: unknown
+        # frames 2 and 4 touch the pose-free frame: one-sided velocity from their own side only
+        assert s[2]["vx"] == pytest.approx(8.0) and s[4]["vx"] == pytest.approx(8.0)
+        assert math.isnan(s[4]["ax"])  # 4, 5 then the 1.5 s gap: no three-point stencil without a gap
+        assert s[6]["vx"] == pytest.approx(8.0) and s[6]["ax"] == pytest.approx(0.0, abs=1e-9)
+        # frame 5 sits before the gap and after frame 4 only: one-sided, never the 1.5 s chord to frame 6
+        jumped = [FrameRecord(f.token, f.timestamp_us, None, np.eye(3), np.eye(4), f.T_world_ego) for f in frames]
+        for f in jumped[6:]:
+            f.T_world_ego = f.T_world_ego.copy()
+            f.T_world_ego[0, 3] += 100.0
+        fill_motion_from_poses(jumped)
+        assert jumped[5].signals["vx"] == pytest.approx(8.0) and jumped[6].signals["vx"] == pytest.approx(8.0)
 
     def test_too_few_poses(self):
         one = g.ego_motion_from_poses([0.0], np.eye(4)[None], 0)

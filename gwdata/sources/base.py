@@ -204,14 +204,17 @@ def fill_motion_from_poses(frames: list) -> None:
     """Fill NaN velocity/acceleration/yaw rate of each frame from finite differences of the stream's poses.
 
     Used by sources with no stored ego motion (DGP, nuScenes scenes without CAN). Frames without a pose stay NaN.
+    No difference spans more than geometry.MAX_GAP_STEPS x the stream's step (the median interval of all its
+    frames, posed or not), so across dropped frames or a missing pose the values stay unknown.
     """
     idx = [i for i, f in enumerate(frames) if f.T_world_ego is not None]
     if len(idx) < 2:
         return
+    step = float(np.median(np.diff([f.timestamp_us for f in frames]))) * 1e-6
     times = np.array([frames[i].timestamp_us for i in idx], dtype=np.float64) * 1e-6
     poses = np.stack([frames[i].T_world_ego for i in idx])
     for k, i in enumerate(idx):
-        m = geometry.ego_motion_from_poses(times, poses, k)
+        m = geometry.ego_motion_from_poses(times, poses, k, max_gap_s=geometry.MAX_GAP_STEPS * step)
         s = frames[i].signals
         for name in ("vx", "vy", "ax", "ay", "yaw_rate"):
             if not np.isfinite(s.get(name, NAN)):
