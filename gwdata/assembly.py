@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from collections import Counter
 from dataclasses import asdict, dataclass
@@ -19,7 +20,7 @@ import numpy as np
 
 from . import clip as clipfmt
 from . import geometry, imaging
-from .errors import BadInput
+from .errors import BadInput, GwdataError
 
 TRAJ_STEP_S = 0.5      # NAVSIM: 8 poses at 0.5 s
 STEP_TOLERANCE = 0.2    # consecutive clip frames are less than 20 % off the step apart
@@ -40,12 +41,10 @@ class ClipOptions:
     require_trajectory: bool = False
 
     def __post_init__(self):
-        if self.n_obs < 1 or self.n_fut < 0 or self.stride < 1 or self.step_s <= 0:
-            raise ValueError("n_obs >= 1, n_fut >= 0, stride >= 1 and step > 0 are required")
-        if not 0 < self.max_depth <= clipfmt.MAX_STORED_DEPTH:
-            raise ValueError(f"--max-depth must be in (0, {clipfmt.MAX_STORED_DEPTH:.2f}] m (16-bit depth storage)")
-        if self.size is not None and self.native_res:
-            raise ValueError("--size and --native-res exclude each other")
+        # contradictory or impossible values would silently give all-zero depth flagged available: refuse them
+        problem = options_problem(self)
+        if problem:
+            raise GwdataError(problem)
 
     @property
     def n_frames(self) -> int:
@@ -55,6 +54,26 @@ class ClipOptions:
         d = asdict(self)
         d["size"] = list(self.size) if self.size is not None else None
         return d
+
+
+def options_problem(o: ClipOptions):
+    """The one-line reason ``o`` cannot be converted with (contradictory or impossible values), or None."""
+    if o.n_obs < 1 or o.n_fut < 0 or o.stride < 1:
+        return "--obs-frames >= 1, --future-frames >= 0 and --stride >= 1 are required"
+    if not (math.isfinite(o.step_s) and o.step_s > 0):
+        return f"--step must be a positive number of seconds, got {o.step_s}"
+    if not (math.isfinite(o.max_depth) and 0 < o.max_depth <= clipfmt.MAX_STORED_DEPTH):
+        return f"--max-depth must be in (0, {clipfmt.MAX_STORED_DEPTH:.2f}] m (16-bit depth storage), got {o.max_depth}"
+    if not (math.isfinite(o.min_depth) and o.min_depth > 0):
+        return f"--min-depth must be a positive number of metres, got {o.min_depth}"
+    if o.min_depth >= o.max_depth:
+        return (f"--min-depth {o.min_depth:g} m is not below --max-depth {o.max_depth:g} m: "
+                "no depth could be kept")
+    if o.size is not None and o.native_res:
+        return "--size and --native-res exclude each other"
+    if o.width < imaging.PATCH or (o.size is not None and min(o.size) < imaging.PATCH):
+        return f"output width and height must be at least {imaging.PATCH} (one ViT patch)"
+    return None
 
 
 def options_hash(clip_options: ClipOptions, source_options: dict, source_name: str, version: str) -> str:

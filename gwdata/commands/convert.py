@@ -59,6 +59,9 @@ def _run_convert(source_name, **kw):
     from gwdata.assembly import ClipOptions
     from gwdata.convert import convert
 
+    if kw["overwrite"] and kw["retry_failed"]:  # the first clears the failure records the second would retry
+        raise GwdataError("--overwrite (redo every scene) and --retry-failed (redo only failed scenes) "
+                          "exclude each other")
     clip_options = ClipOptions(n_obs=kw["obs_frames"], n_fut=kw["future_frames"], step_s=kw["step"],
                                stride=kw["stride"], width=kw["width"], size=kw["size"], native_res=kw["native_res"],
                                min_depth=kw["min_depth"], max_depth=kw["max_depth"],
