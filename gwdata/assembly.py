@@ -19,7 +19,7 @@ from typing import Optional
 import numpy as np
 
 from . import clip as clipfmt
-from . import geometry, imaging
+from . import geometry, imaging, undistorted_region
 from .errors import BadInput, GwdataError
 
 TRAJ_STEP_S = 0.5      # NAVSIM: 8 poses at 0.5 s
@@ -128,6 +128,7 @@ class FrameProduct:
     K_out: np.ndarray
     out_hw: tuple
     missing: list  # human-readable reasons for unavailable items
+    valid_share: float = 1.0  # share of output pixels the native image covers (undistorted_region)
 
 
 class StreamAssembler:
@@ -199,8 +200,14 @@ class StreamAssembler:
                 out = imaging.resample_image(image, plan)
             jpeg = clipfmt.encode_jpeg(out)
         depth = self._depth(f, plan, hw, missing)
+        valid_share = 1.0
+        if imaging.has_distortion(f.distortion):  # pincushion corners show no scene: they carry no depth
+            inside = undistorted_region.valid_mask(f.K, f.distortion, plan, hw, imaging.Undistorter.OVERSAMPLE)
+            valid_share = undistorted_region.share(inside)
+            if depth is not None:
+                depth = np.where(inside, depth, 0).astype(np.float32)
         prod = FrameProduct(jpeg, clipfmt.encode_depth_png(depth) if depth is not None else None, plan.K_out,
-                            tuple(plan.out_hw), missing)
+                            tuple(plan.out_hw), missing, valid_share)
         self._cache[j] = prod
         self.frames_processed += 1
         return prod
@@ -401,6 +408,7 @@ class StreamAssembler:
             "step_s": o.step_s, "image_hw": [int(hw[0]), int(hw[1])], "ego_origin": h["ego_origin"],
             "depth_kind": h["depth_kind"], "converter": h["converter"], "options_hash": h["options_hash"],
             "time_source": h.get("time_source", "timestamp"),
+            "valid_share": [p.valid_share for p in prods],
             "available": {"image": image_av, "depth": depth_av, "pose": pose_ok,
                           "trajectory": trajectory is not None, "ego_status": bool(np.isfinite(status[0])),
                           "agents": agents is not None},
