@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import posixpath
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import GwdataError
+from ..paths import relative
 from ..shards import file_sha256
 from .errors import MixError
 from .permutation import permute, round_keys, source_key
@@ -57,6 +60,8 @@ class Mix:
         self._keys = [source_key(self.seed, s) for s in range(self.k)]
         self.per_epoch = [self.count(s, self.epoch_clips) for s in range(self.k)]
         self.weights = [Fraction(r, self.period) for r in self.ratio]
+        if self.path is not None:
+            self.source_paths()  # refuse bad stored paths when the file is read, not when a worker opens them
 
     # -- counting ------------------------------------------------------------------------------------------
     def count(self, s: int, n: int) -> int:
@@ -65,8 +70,21 @@ class Mix:
         return m * self.ratio[s] + int(np.searchsorted(self._pos[s], t))
 
     def source_paths(self) -> list:
+        """Each source's manifest.json, from the paths stored relative to the mix file.
+
+        A mix file usually sits beside its datasets, not above them (``manifests/x.mix.json`` naming
+        ``../out/nuscenes/manifest.json``), so a stored path may climb with ``..``; it must be relative and name a
+        ``manifest.json``, whose own shard paths :func:`gwdata.manifest.load_manifest` confines to its folder, and
+        whose sha256 :meth:`verify_sources` checks. Anything else is a MixError naming the mix file.
+        """
         base = self.path.parent if self.path is not None else Path(".")
-        return [base / s["manifest"] for s in self.sources]
+        out = []
+        for src in self.sources:
+            rel = relative(src.get("manifest"), self.path, f"source {src.get('name')!r} manifest", error=MixError)
+            if posixpath.basename(rel) != "manifest.json":
+                raise MixError(f"source {src.get('name')!r} manifest {rel!r} is not a manifest.json", self.path)
+            out.append(Path(os.path.normpath(base / rel)))
+        return out
 
     def verify_sources(self) -> list:
         """Check each source manifest still exists with the recorded sha256; returns their resolved paths."""

@@ -31,6 +31,7 @@ import numpy as np
 
 from .. import geometry
 from ..errors import BadInput
+from ..paths import inside
 from .base import Source, read_bytes
 
 DEPTH = "depth"
@@ -165,15 +166,20 @@ def find_scene_dataset(root) -> Optional[str]:
 def read_scene_dataset(path) -> list:
     """[(split name, scene JSON path)] of a scene dataset file, paths resolved against its folder."""
     d = load_json(path)
-    splits = d.get("scene_splits")
+    splits = d.get("scene_splits") if isinstance(d, dict) else None
     if not isinstance(splits, dict):
         raise BadInput("has no scene_splits", path)
     base = os.path.dirname(os.path.abspath(path))
     out = []
     for key in sorted(splits, key=lambda k: (len(str(k)), str(k))):
         name = SPLIT_NAMES.get(str(key), str(key).lower())
-        for fn in (splits[key] or {}).get("filenames", []):
-            out.append((name, os.path.normpath(os.path.join(base, fn))))
+        entry = splits[key] or {}
+        names = entry.get("filenames", []) if isinstance(entry, dict) else None
+        if not isinstance(names, list):
+            raise BadInput(f"scene_splits {key}: 'filenames' is not a list", path)
+        for fn in names:
+            out.append((name, inside(base, fn, path, f"scene_splits {key} filename", error=BadInput,
+                                     root_name="the scene dataset's folder")))
     return out
 
 

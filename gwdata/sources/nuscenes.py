@@ -45,6 +45,7 @@ import numpy as np
 
 from .. import geometry
 from ..errors import BadInput, GwdataError, SkipScene
+from ..paths import inside
 from .base import (AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo,
                    fill_motion_from_poses, known_cameras, read_bytes, split_camera_option,
                    unknown_signals)
@@ -231,7 +232,8 @@ def _sensor_record(tb: _Tables, sd: dict, cache: dict) -> dict:
         cs = tb.get("calibrated_sensor", sd["calibrated_sensor_token"], ref)
         ep = tb.get("ego_pose", sd["ego_pose_token"], ref)
         cache[key] = {"token": sd["token"], "timestamp_us": int(sd["timestamp"]),
-                      "path": os.path.join(tb.nusc.dataroot, sd["filename"]),
+                      "path": inside(tb.nusc.dataroot, sd["filename"], os.path.join(tb.root, "sample_data.json"),
+                                     f"sample_data {sd['token']} filename", error=BadInput),
                       "T_ego_sensor": tb.matrix("calibrated_sensor", cs), "T_world_ego": tb.matrix("ego_pose", ep),
                       "cs": cs, "key": bool(sd["is_key_frame"])}
     return cache[key]

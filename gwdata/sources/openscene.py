@@ -45,6 +45,7 @@ import numpy as np
 
 from .. import geometry
 from ..errors import BadInput, GwdataError
+from ..paths import inside
 from . import pcd, safe_pickle
 from .base import (AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo, known_cameras,
                    split_camera_option, unknown_signals)
@@ -242,16 +243,6 @@ def parse_cameras(value) -> list:
     if names == "all":
         return list(CAMERAS)
     return known_cameras(list(dict.fromkeys(n.upper() for n in names)), CAMERAS, "OpenScene")
-
-
-def _relpath(value, what: str) -> str:
-    """A pickle-stored blob path, checked to be relative and not to climb out of sensor_blobs/<split>/."""
-    if not isinstance(value, str) or not value:
-        raise ValueError(f"{what} is not a non-empty string")
-    p = value.replace("\\", "/")
-    if p.startswith("/") or ".." in p.split("/"):
-        raise ValueError(f"{what} {value!r} is not a path relative to sensor_blobs/<split>/")
-    return p
 
 
 def _array(value, shape, what: str) -> np.ndarray:
@@ -488,7 +479,7 @@ class OpenSceneSource(Source):
                 last_ts = ts
                 T_world_ego = _pose(fr)
                 _check_lidar2ego(fr)
-                lidar = LidarRef(path=str(blobs / _relpath(fr["lidar_path"], "lidar_path")),
+                lidar = LidarRef(path=inside(blobs, fr["lidar_path"], pkl, f"{where} lidar_path", error=BadInput),
                                  T_ego_sensor=np.eye(4), T_world_ego=None)
                 signals = _signals(fr, notes, where)
                 agents = _agents(fr, T_world_ego, notes, where)
@@ -499,7 +490,7 @@ class OpenSceneSource(Source):
                     if c not in cams:
                         raise ValueError(f"'cams' has no {c} (has {', '.join(sorted(map(str, cams)))})")
                     K, T_ego_cam, dist = _camera_calibration(cams[c], c)
-                    image = str(blobs / _relpath(cams[c]["data_path"], f"{c}.data_path"))
+                    image = inside(blobs, cams[c]["data_path"], pkl, f"{where} {c}.data_path", error=BadInput)
                     hw = cls._checked_hw(c, image, K, hw_checked)
                     streams[c].append(FrameRecord(
                         token=token, timestamp_us=ts, image_path=image, K=K, T_ego_cam=T_ego_cam,

@@ -33,6 +33,7 @@ from __future__ import annotations
 import os
 
 from ..errors import BadInput, SkipScene
+from ..paths import inside
 from . import dgp
 from .base import (FrameRecord, SceneData, SceneTask, SourceInfo, fill_motion_from_poses, split_camera_option,
                    unknown_signals)
@@ -230,14 +231,7 @@ def _camera_stream(scene, scene_dir, cam, calibration, scene_path):
 def _inside(scene_dir, rel, scene_path) -> str:
     """``rel`` (a file name stored in the scene JSON) joined to the scene folder; BadInput naming the scene JSON when
     it is absolute or leads out of the folder (downloaded files are untrusted)."""
-    if os.path.isabs(rel):
-        raise BadInput(f"stored file name {rel!r} is an absolute path; refused (files must lie in the scene folder)",
-                       scene_path)
-    base = os.path.normpath(scene_dir)
-    p = os.path.normpath(os.path.join(base, rel))
-    if os.path.commonpath([base, p]) != base:
-        raise BadInput(f"stored file name {rel!r} leads out of the scene folder; refused", scene_path)
-    return p
+    return inside(scene_dir, rel, scene_path, "stored file name", error=BadInput, root_name="the scene folder")
 
 
 def _resolve(scene_dir, stored, fallback, scene_path) -> str:
