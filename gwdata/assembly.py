@@ -25,6 +25,13 @@ from .errors import BadInput, GwdataError
 TRAJ_STEP_S = 0.5      # NAVSIM: 8 poses at 0.5 s
 STEP_TOLERANCE = 0.2    # consecutive clip frames are less than 20 % off the step apart
 
+# Clip skip reasons: the keys of StreamAssembler.skipped, of done records' clip_skips and of the summary. Code and
+# tests refer to these names, never to the prose, so a reworded reason cannot leave a check that always passes.
+SKIP_SHORT_CHAIN = "chain of frames shorter than a clip"
+SKIP_OBSERVED_MISSING = "observed frame lacks sensor data"
+SKIP_NO_TRAJECTORY = "trajectory unavailable (--require-trajectory)"
+SKIP_REASONS = (SKIP_SHORT_CHAIN, SKIP_OBSERVED_MISSING, SKIP_NO_TRAJECTORY)
+
 
 @dataclass(frozen=True)
 class ClipOptions:
@@ -34,8 +41,9 @@ class ClipOptions:
     step_s: float = 0.5
     stride: int = 1
     width: int = imaging.DEFAULT_WIDTH
-    size: Optional[tuple] = None      # (W, H)
+    size: Optional[tuple] = None      # (W, H); None: width x the 16:9 height (or the native aspect's)
     native_res: bool = False
+    native_aspect: bool = False       # height from the native image's aspect instead of 16:9
     min_depth: float = 1.0
     max_depth: float = 150.0
     require_trajectory: bool = False
@@ -49,6 +57,20 @@ class ClipOptions:
     @property
     def n_frames(self) -> int:
         return self.n_obs + self.n_fut
+
+    @property
+    def output_size(self):
+        """(W, H) every frame is cropped (about the principal point) and resized to, or None when the height
+        follows each camera's native aspect (``native_aspect``) or the native grid is kept (``native_res``).
+
+        The default, ``width`` x the multiple of 14 nearest ``width`` * 9 / 16 (518x294), is shared by every
+        source, so the four converters' default outputs mix without reconversion.
+        """
+        if self.size is not None:
+            return tuple(int(x) for x in self.size)
+        if self.native_res or self.native_aspect:
+            return None
+        return (int(self.width), max(imaging.PATCH, int(round(self.width * 9 / 16 / imaging.PATCH)) * imaging.PATCH))
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -71,6 +93,8 @@ def options_problem(o: ClipOptions):
                 "no depth could be kept")
     if o.size is not None and o.native_res:
         return "--size and --native-res exclude each other"
+    if o.native_aspect and (o.size is not None or o.native_res):
+        return "--native-aspect applies to --width only: it excludes --size and --native-res"
     if o.width < imaging.PATCH or (o.size is not None and min(o.size) < imaging.PATCH):
         return f"output width and height must be at least {imaging.PATCH} (one ViT patch)"
     return None
@@ -136,6 +160,12 @@ class StreamAssembler:
 
     After iterating :meth:`clips`, ``skipped`` counts clip-level skip reasons and ``examples`` holds one example
     message per reason; ``future_unavailable`` counts clips written with some future frame unavailable.
+
+    ``frame_records`` lists the frames noted bad by :meth:`note_frame` (a source file of the frame missing or
+    unreadable: kind ``frame``; a quality check flagged an item unavailable: kind ``warning``), each a dict
+    ``{kind, scene, camera, token, timestamp_us, file, reason, clips, flagged}`` where ``clips`` are the keys of
+    the clips not written because the frame was one of their observed frames and ``flagged`` the keys of clips
+    written with the frame flagged unavailable. Such a frame costs only the clips that use it.
     """
 
     def __init__(self, source_cls, scene, camera: str, frames: list, opts: ClipOptions, header: dict):
@@ -150,6 +180,8 @@ class StreamAssembler:
         self.future_unavailable = 0
         self.frames_processed = 0
         self.requested, self.emitted = set(), set()
+        self.frame_records = []
+        self._frame_notes = {}  # stream index -> its records
         self._cache = {}
         self._pose_valid = {}
         self._undistort = imaging.Undistorter()
@@ -157,6 +189,30 @@ class StreamAssembler:
         self._times = np.array([f.timestamp_us for f in frames], dtype=np.int64)
 
     # ---------------------------------------------------------------- per-frame work (once per frame)
+
+    def note_frame(self, j: int, kind: str, file, reason: str) -> None:
+        """Record that stream frame ``j`` is bad (see the class docstring); one record per (frame, kind)."""
+        if kind not in ("frame", "warning"):
+            raise ValueError(f"frame record kind {kind!r}: use 'frame' or 'warning'")
+        reason = str(reason).strip().splitlines()[0] if str(reason).strip() else "unknown"
+        for rec in self._frame_notes.get(j, []):
+            if rec["kind"] == kind:
+                if reason not in rec["reason"].split("; "):
+                    rec["reason"] += f"; {reason}"
+                return
+        f = self.frames[j]
+        rec = {"kind": kind, "scene": str(self.scene), "camera": self.camera, "token": str(f.token),
+               "timestamp_us": int(f.timestamp_us), "file": None if file is None else str(file), "reason": reason,
+               "clips": [], "flagged": []}
+        self._frame_notes.setdefault(j, []).append(rec)
+        self.frame_records.append(rec)
+
+    def _frame_failed(self, j: int, e: BadInput, missing: list) -> None:
+        """A source file of frame j is missing or unreadable: the item is unavailable, the frame recorded."""
+        msg = str(e)
+        missing.append(msg)
+        reason = msg[len(e.path) + 2:] if e.path and msg.startswith(f"{e.path}: ") else msg
+        self.note_frame(j, "frame", e.path, reason)
 
     def _native_hw(self, frame, image=None):
         if frame.image_hw is not None:
@@ -172,7 +228,7 @@ class StreamAssembler:
         if self._plan is None or self._plan[0] != key:
             o = self.opts
             try:
-                plan = imaging.plan_output(frame.K, hw, width=o.width, size=o.size, native=o.native_res)
+                plan = imaging.plan_output(frame.K, hw, width=o.width, size=o.output_size, native=o.native_res)
             except ValueError as e:
                 raise BadInput(str(e), frame.image_path) from None
             self._plan = (key, plan)
@@ -184,10 +240,17 @@ class StreamAssembler:
         f = self.frames[j]
         missing = []
         image = None
-        if f.image_path is None or not os.path.exists(f.image_path):
-            missing.append(f"image {f.image_path or '(none)'} missing")
-        else:
-            image = self.src.read_image(f.image_path)
+        try:
+            if f.image_path is None:
+                missing.append("no image")
+            elif not os.path.exists(f.image_path):
+                raise BadInput("image file is missing", f.image_path)
+            else:
+                image = self.src.read_image(f.image_path)
+                self._native_hw(f, image)
+        except BadInput as e:  # one unreadable image costs only the clips that observe this frame
+            image = None
+            self._frame_failed(j, e, missing)
         hw = self._native_hw(f, image) or self._stream_hw()
         if hw is None:
             raise BadInput(f"no image of camera {self.camera} exists to take the native size from")
@@ -199,7 +262,11 @@ class StreamAssembler:
             else:
                 out = imaging.resample_image(image, plan)
             jpeg = clipfmt.encode_jpeg(out)
-        depth = self._depth(f, plan, hw, missing)
+        try:
+            depth = self._depth(f, plan, hw, missing)
+        except BadInput as e:
+            depth = None
+            self._frame_failed(j, e, missing)
         valid_share = 1.0
         if imaging.has_distortion(f.distortion):  # pincushion corners show no scene: they carry no depth
             inside = undistorted_region.valid_mask(f.K, f.distortion, plan, hw, imaging.Undistorter.OVERSAMPLE)
@@ -218,21 +285,23 @@ class StreamAssembler:
                 return tuple(f.image_hw)
         for f in self.frames:
             if f.image_path and os.path.exists(f.image_path):
-                return self.src.read_image(f.image_path).shape[:2]
+                try:
+                    return self.src.read_image(f.image_path).shape[:2]
+                except BadInput:  # recorded when that frame itself is processed
+                    continue
         return None
 
     def _depth(self, f, plan, native_hw, missing):
         o = self.opts
         if f.depth_path is not None:
             if not os.path.exists(f.depth_path):
-                missing.append(f"depth {f.depth_path} missing")
-                return None
+                raise BadInput("depth file is missing", f.depth_path)
             raw = np.asarray(self.src.read_depth(f.depth_path), dtype=np.float32)
             if raw.shape != tuple(native_hw):
                 raise BadInput(f"depth is {raw.shape[1]}x{raw.shape[0]}, image is {native_hw[1]}x{native_hw[0]}",
                                f.depth_path)
-            if imaging.has_distortion(f.distortion):
-                raise BadInput("dense depth of a distorted camera is not supported", f.depth_path)
+            if imaging.has_distortion(f.distortion):  # the camera's, not the frame's problem: fails the scene
+                raise GwdataError(f"dense depth of a distorted camera ({self.camera}) is not supported", f.depth_path)
             raw = np.where(np.isfinite(raw) & (raw > 0) & (raw <= o.max_depth), raw, 0).astype(np.float32)
             return imaging.resample_depth(raw, plan)
         if not f.lidar:
@@ -242,8 +311,7 @@ class StreamAssembler:
         T_world_cam = None if f.T_world_ego is None else f.T_world_ego @ f.T_ego_cam
         for ref in f.lidar:
             if not os.path.exists(ref.path):
-                missing.append(f"point cloud {ref.path} missing")
-                return None
+                raise BadInput("point cloud file is missing", ref.path)
             # sources reject NaN poses; this guard keeps a bad one from silently emptying a depth map
             if any(T is not None and not np.all(np.isfinite(T)) for T in (ref.T_world_ego, f.T_world_ego)):
                 missing.append(f"point cloud {ref.path}: ego pose not finite")
@@ -343,7 +411,7 @@ class StreamAssembler:
             self.requested = {f.token for f in self.frames if f.token in want_tokens}
         for seg in select_frames(self._times, o.step_s):
             if len(seg) < F:
-                self._skip("chain of frames shorter than a clip", f"{self.scene}/{self.camera}: {len(seg)} "
+                self._skip(SKIP_SHORT_CHAIN, f"{self.scene}/{self.camera}: {len(seg)} "
                            f"frames at {o.step_s}s steps from frame {self.frames[seg[0]].token}, a clip needs {F}")
                 continue
             for a in range(0, len(seg) - F + 1, o.stride):
@@ -359,18 +427,27 @@ class StreamAssembler:
                     self.emitted.add(token)
                     yield clip
 
+    def _clip_key(self, c: int) -> str:
+        return clipfmt.sanitize_key(f"{self.scene}_{self.camera}_{self.frames[c].token}")
+
     def _clip(self, idx: list, c: int):
         o = self.opts
         frames = [self.frames[j] for j in idx]
         prods = [self._product(j) for j in idx]
-        for k in range(o.n_obs):
-            if prods[k].jpeg is None or prods[k].depth_png is None:
-                self._skip("observed frame lacks sensor data",
-                           f"{self.scene}/{self.camera} frame {frames[k].token}: {'; '.join(prods[k].missing)}")
-                return None
+        key = self._clip_key(c)
+        lacking = [k for k in range(o.n_obs) if prods[k].jpeg is None or prods[k].depth_png is None]
+        if lacking:
+            k = lacking[0]
+            recs = [r for kk in lacking for r in self._frame_notes.get(idx[kk], [])]
+            for r in recs:
+                if key not in r["clips"]:
+                    r["clips"].append(key)
+            self._skip(SKIP_OBSERVED_MISSING,
+                       f"{self.scene}/{self.camera} frame {frames[k].token}: {'; '.join(prods[k].missing)}")
+            return None
         trajectory = self._trajectory(c)
         if trajectory is None and o.require_trajectory:
-            self._skip("trajectory unavailable (--require-trajectory)", f"{self.scene}/{self.camera} {frames[0].token}")
+            self._skip(SKIP_NO_TRAJECTORY, f"{self.scene}/{self.camera} {frames[0].token}")
             return None
         F = len(idx)
         pose_ok = [self._pose_ok(j) for j in idx]
@@ -397,12 +474,16 @@ class StreamAssembler:
         depth_av = [p.depth_png is not None for p in prods]
         if not all(image_av) or not all(depth_av):
             self.future_unavailable += 1
+            for k in range(F):
+                if not (image_av[k] and depth_av[k]):
+                    for r in self._frame_notes.get(idx[k], []):
+                        r["flagged"].append(key)
         cur = self.frames[c]
         h = self.header
         meta = {
             "schema_version": clipfmt.SCHEMA_VERSION, "source": h["source"], "split": h["split"],
             "scene": str(self.scene), "camera": self.camera,
-            "key": clipfmt.sanitize_key(f"{self.scene}_{self.camera}_{cur.token}"),
+            "key": key,
             "current_token": str(cur.token), "frame_tokens": [str(f.token) for f in frames],
             "timestamps_us": [int(f.timestamp_us) for f in frames], "n_obs": o.n_obs, "n_fut": o.n_fut,
             "step_s": o.step_s, "image_hw": [int(hw[0]), int(hw[1])], "ego_origin": h["ego_origin"],

@@ -1,9 +1,9 @@
-"""Clip format v1: what one webdataset sample holds, how it is stored and how it decodes.
+"""Clip format v2: what one clip holds, how its members are encoded and how they decode.
 
 A clip is one camera over F = n_obs + n_fut frames at a fixed step; frame c = n_obs - 1 is the current frame.
 Decoded, it is a dict with exactly the keys of :data:`CLIP_KEYS` (shapes in docs/clip-format.md).
 
-Storage (members of one sample, all under the sample key):
+A clip's members, as this module encodes and decodes them (names inside the clip):
 
 - ``meta.json``          the ``meta`` dict (canonical JSON).
 - ``geom.npz``           small arrays (intrinsics, poses, encodings, trajectory, ego status, agents); a
@@ -12,8 +12,9 @@ Storage (members of one sample, all under the sample key):
 - ``f<i>.depth.png``     frame i's depth as 16-bit PNG in 1/256 m (0 = unknown, at most 255.996 m); absent
                          when depth is unavailable.
 
-Point maps are not stored: they are the stored depth unprojected with the stored intrinsics.
-No member is a pickle.
+In the shards these members live inside segments (:mod:`gwdata.segment`): each frame is stored once and the
+per-clip index maps the clip's member names onto the segment's. Point maps are not stored: they are the stored
+depth unprojected with the stored intrinsics. No member is a pickle.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ import numpy as np
 
 from . import geometry
 
-SCHEMA_VERSION = "gwdata.clip/1"
+SCHEMA_VERSION = "gwdata.clip/2"
+V1_SCHEMA_VERSION = "gwdata.clip/1"  # every frame stored in every clip; no longer read (reconvert)
 CLIP_KEYS = ("meta", "images", "depth", "points", "intrinsics", "T_ego_cam", "rel_pose", "pose_enc",
              "T_cur_ego", "trajectory", "ego_status", "ego_status_valid", "agents")
 PER_FRAME_FIELDS = ("images", "depth", "points")
@@ -263,14 +265,27 @@ def member_filter(fields, frames, meta_or_counts):
     return want.__contains__
 
 
-def decode_clip(members: dict, fields=None, frames=None) -> dict:
+def cached(cache, kind, data, fn, *extra):
+    """fn(data, *extra), remembered in ``cache`` by the identity of ``data`` (which the cache keeps alive)."""
+    if cache is None:
+        return fn(data, *extra)
+    k = (kind, id(data)) + tuple(x.tobytes() for x in extra)
+    hit = cache.get(k)
+    if hit is None:
+        hit = cache[k] = (data, fn(data, *extra))
+    return hit[1]
+
+
+def decode_clip(members: dict, fields=None, frames=None, cache=None) -> dict:
     """{member name: bytes} -> clip dict holding ``fields`` (all by default; ``meta`` always).
 
     Args:
-        members: raw member bytes keyed by member name without the sample key (``meta.json``, ``f0.jpg``...).
+        members: raw member bytes keyed by the clip's member names (``meta.json``, ``f0.jpg``...).
         fields: clip keys to decode; others are left out of the result.
         frames: optional {field: 'all'|'obs'|'fut'|[indices]} for the per-frame fields images/depth/points;
             the returned array then holds only those frames, in that order.
+        cache: optional dict shared by the clips of one segment: a frame member passed as the same bytes object
+            to several clips is then decoded (and unprojected) once. The returned arrays are never shared.
     """
     fields = normalize_fields(fields)
     frames = frames or {}
@@ -291,7 +306,7 @@ def decode_clip(members: dict, fields=None, frames=None) -> dict:
         for j, i in enumerate(sel):
             data = members.get(image_member(i))
             if data is not None:
-                imgs[j] = decode_jpeg(data)
+                imgs[j] = cached(cache, "jpg", data, decode_jpeg)
         out["images"] = imgs
     if "depth" in fields or "points" in fields:
         depth_cache = {}
@@ -299,7 +314,8 @@ def decode_clip(members: dict, fields=None, frames=None) -> dict:
         def depth_of(i):
             if i not in depth_cache:
                 data = members.get(depth_member(i))
-                depth_cache[i] = decode_depth_png(data) if data is not None else np.zeros((H, W), np.float32)
+                depth_cache[i] = cached(cache, "png", data, decode_depth_png) if data is not None \
+                    else np.zeros((H, W), np.float32)
             return depth_cache[i]
 
         if "depth" in fields:
@@ -309,12 +325,11 @@ def decode_clip(members: dict, fields=None, frames=None) -> dict:
             sel = frame_selection(frames.get("points"), meta)
             pts = np.zeros((len(sel), H, W, 3), np.float32)
             for j, i in enumerate(sel):
-                pts[j] = geometry.unproject_depth(depth_of(i), geom["intrinsics"][i])
+                data = members.get(depth_member(i))
+                K = geom["intrinsics"][i]
+                if data is not None:  # unprojected once per (frame, K) when a segment shares the frame
+                    pts[j] = cached(cache, "points", data, lambda _d, K: geometry.unproject_depth(depth_of(i), K), K)
+                else:
+                    pts[j] = geometry.unproject_depth(depth_of(i), K)
             out["points"] = pts
     return {k: out[k] for k in CLIP_KEYS if k in out}
-
-
-def decode_webdataset_sample(sample: dict, fields=None, frames=None) -> dict:
-    """Decode a raw sample from plain ``webdataset.WebDataset`` (keys '__key__', 'meta.json', 'f0.jpg', ...)."""
-    members = {k: v for k, v in sample.items() if not k.startswith("__")}
-    return decode_clip(members, fields=fields, frames=frames)

@@ -1,8 +1,15 @@
-"""``gwdata.open_dataset``: random access and stored-order iteration over a converted dataset folder."""
+"""``gwdata.open_dataset``: random access, stored-order iteration and segment iteration over a dataset folder.
+
+Every member read is checked against the CRC32 the index stores for it, so a flipped byte in a shard is refused
+with the shard, the clip and the member named instead of being served.
+"""
 
 from __future__ import annotations
 
+import json
 import zipfile
+import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -13,7 +20,41 @@ import pyarrow.compute as pc
 from . import clip as clipfmt
 from .errors import GwdataError
 from .manifest import load_index, load_manifest
+from .segment import SEGMENT_MEMBER
 from .shards import RangeReader
+
+
+@dataclass
+class SegmentFrames:
+    """One segment as :meth:`ClipDataset.iter_segments` yields it: its frames decoded once, and its clips.
+
+    Attributes:
+        key: segment key (the shard sample's key). meta: the segment's ``segment.json`` (scene, camera, source,
+            split, ``frame_tokens[L]``, ``timestamps_us[L]``, ``image_hw``, availability, its clips).
+        indices: dataset indices (``ds[i]``) of the clips inside, in stored order.
+        images: uint8 (L, H, W, 3) RGB of every segment frame (zeros where unavailable), or None when the
+            fields do not include images. depth: float32 (L, H, W) metres, 0 = unknown, or None when the fields
+            include neither depth nor points.
+        image_available, depth_available: bool (L,).
+    """
+    key: str
+    shard: str
+    meta: dict
+    indices: list
+    images: object = None
+    depth: object = None
+    image_available: object = None
+    depth_available: object = None
+    _dataset: object = field(default=None, repr=False)
+    _members: dict = field(default_factory=dict, repr=False)
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def clips(self):
+        """Yield (dataset index, clip dict) for the clips of this segment; each clip equals ``ds[i]`` (same
+        fields and frames) and is built from the frames already decoded here."""
+        ds = self._dataset
+        for i in self.indices:
+            yield i, ds._decode(i, self._members[i], cache=self._cache)
 
 
 class ClipDataset:
@@ -49,40 +90,111 @@ class ClipDataset:
             raise GwdataError("manifest clip_format lacks n_obs/n_fut (mixed frame counts)", self.manifest["_path"])
         wanted = clipfmt.member_filter(self.fields, self.frames, counts) if self.index.num_rows else bool
         self._wanted_codes = np.array([wanted(n) for n in self._vocab], dtype=bool)
+        seg_wanted = clipfmt.member_filter(self.fields, None, counts) if self.index.num_rows else bool
+        self._segment_codes = np.array([seg_wanted(n) for n in self._vocab], dtype=bool)
         self._offsets = self.index.column("member_offsets").combine_chunks().values.to_numpy()
         self._sizes = self.index.column("member_sizes").combine_chunks().values.to_numpy()
+        self._crc = self.index.column("member_crc32").combine_chunks().values.to_numpy()
         self.keys = self.index.column("key").to_pylist()
 
     def __len__(self) -> int:
         return len(self.keys)
 
-    def read_members(self, i: int) -> dict:
-        """Raw bytes of the members clip ``i``'s decode needs, keyed by member name."""
+    def _checked(self, path: str, i: int, name: str, offset: int, size: int, crc: int) -> bytes:
+        data = self._reader.read(path, offset, size)
+        if zlib.crc32(data) != crc:
+            raise GwdataError(f"clip {self.keys[i]}: member {name} fails its CRC32 check (the shard is corrupt); "
+                              f"run gwdata manifest verify {self.folder}", path)
+        return data
+
+    def read_members(self, i: int, _wanted=None, _shared=None) -> dict:
+        """Raw bytes of the members clip ``i``'s decode needs, keyed by the clip's member names, each one
+        checked against its CRC32 (a mismatch raises GwdataError naming the shard, the clip and the member)."""
         if not 0 <= i < len(self):
             raise IndexError(i)
+        wanted = self._wanted_codes if _wanted is None else _wanted
         path = self._shard_paths[self._shard_codes[i]]
         out = {}
         for j in range(self._row_start[i], self._row_start[i + 1]):
             code = self._name_codes[j]
-            if self._wanted_codes[code]:
-                out[self._vocab[code]] = self._reader.read(path, int(self._offsets[j]), int(self._sizes[j]))
+            if wanted[code]:
+                off, size = int(self._offsets[j]), int(self._sizes[j])
+                data = _shared.get(off) if _shared is not None else None
+                if data is None:
+                    data = self._checked(path, i, self._vocab[code], off, size, int(self._crc[j]))
+                    if _shared is not None:
+                        _shared[off] = data
+                out[self._vocab[code]] = data
         return out
+
+    def _decode(self, i: int, members: dict, cache=None) -> dict:
+        try:
+            return clipfmt.decode_clip(members, fields=self.fields, frames=self.frames, cache=cache)
+        except (ValueError, KeyError, OSError, zipfile.BadZipFile, cv2.error) as e:
+            raise GwdataError(f"clip {self.keys[i]} cannot be decoded ({type(e).__name__}: {e}); "
+                              f"run gwdata manifest verify {self.folder}",
+                              self._shard_paths[self._shard_codes[i]]) from None
 
     def __getitem__(self, i: int) -> dict:
         i = int(i)
         if i < 0:
             i += len(self)
-        members = self.read_members(i)
-        try:
-            return clipfmt.decode_clip(members, fields=self.fields, frames=self.frames)
-        except (ValueError, KeyError, OSError, zipfile.BadZipFile, cv2.error) as e:
-            raise GwdataError(f"clip {self.keys[i]} cannot be decoded ({type(e).__name__}: {e}); "
-                              "run gwdata manifest verify on this dataset",
-                              self._shard_paths[self._shard_codes[i]]) from None
+        return self._decode(i, self.read_members(i))
 
     def __iter__(self):
         for i in range(len(self)):
             yield self[i]
+
+    def iter_segments(self):
+        """Yield the dataset segment by segment, in stored order, as :class:`SegmentFrames`.
+
+        Each segment's frames are read and decoded once (images if the fields hold ``images``, depth if they
+        hold ``depth`` or ``points``), every read is CRC-checked, and ``seg.clips()`` builds each clip from
+        them, equal to ``ds[i]``. Suits whole-dataset passes (validation, statistics) that would otherwise
+        decode every frame once per clip holding it.
+        """
+        segs = self.index.column("segment").to_pylist()
+        starts = self.index.column("segment_start").to_numpy()
+        seg_off = self.index.column("segment_offset").to_numpy()
+        seg_size = self.index.column("segment_size").to_numpy()
+        seg_crc = self.index.column("segment_crc32").to_numpy()
+        want_images = "images" in self.fields
+        want_depth = "depth" in self.fields or "points" in self.fields
+        i, n = 0, len(self)
+        while i < n:
+            end = i + 1
+            while end < n and segs[end] == segs[i] and self._shard_codes[end] == self._shard_codes[i]:
+                end += 1
+            path = self._shard_paths[self._shard_codes[i]]
+            meta = json.loads(self._checked(path, i, SEGMENT_MEMBER, int(seg_off[i]), int(seg_size[i]),
+                                            int(seg_crc[i])))
+            shared, members, cache = {}, {}, {}
+            for k in range(i, end):
+                members[k] = self.read_members(k, _wanted=self._segment_codes, _shared=shared)
+            L = len(meta["frame_tokens"])
+            H, W = meta["image_hw"]
+            seg = SegmentFrames(key=segs[i], shard=self._shard_names[self._shard_codes[i]], meta=meta,
+                                indices=list(range(i, end)), _dataset=self, _members=members, _cache=cache,
+                                image_available=np.array(meta["image_available"], bool),
+                                depth_available=np.array(meta["depth_available"], bool))
+            if want_images:
+                seg.images = np.zeros((L, H, W, 3), np.uint8)
+            if want_depth:
+                seg.depth = np.zeros((L, H, W), np.float32)
+            try:
+                for k in range(i, end):
+                    a = int(starts[k])
+                    for name, data in members[k].items():
+                        if want_images and name.endswith(".jpg"):
+                            seg.images[a + int(name[1:-4])] = clipfmt.cached(cache, "jpg", data, clipfmt.decode_jpeg)
+                        elif want_depth and name.endswith(".depth.png"):
+                            seg.depth[a + int(name[1:-10])] = clipfmt.cached(cache, "png", data,
+                                                                            clipfmt.decode_depth_png)
+            except (ValueError, cv2.error) as e:
+                raise GwdataError(f"segment {segs[i]} cannot be decoded ({type(e).__name__}: {e}); "
+                                  f"run gwdata manifest verify {self.folder}", path) from None
+            yield seg
+            i = end
 
     def shard_paths(self) -> list:
         """Absolute shard paths in manifest order (e.g. for plain ``webdataset.WebDataset``)."""

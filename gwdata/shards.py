@@ -1,7 +1,9 @@
 """Webdataset tar shards: deterministic, atomic writing and random-access reading.
 
-Every member gets mtime 0, mode 0644, uid/gid 0 and empty owner names, so identical clips give identical bytes.
-A shard is written under a temporary name and renamed only when complete; an empty shard is never written.
+A sample is a group of members sharing a key (in clip format v2, one segment of frames with the clips inside
+it). Every member gets mtime 0, mode 0644, uid/gid 0 and empty owner names, so identical samples give identical
+bytes, and the writer records each member's data offset, size and zlib CRC32 for the index. A shard is written
+under a temporary name and renamed only when complete; an empty shard is never written.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tarfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,18 +39,29 @@ def _pad(n: int) -> bytes:
 
 
 @dataclass
-class ClipEntry:
-    """Where one clip's members sit inside a tar: data offsets and sizes, and the clip's byte span."""
+class SampleEntry:
+    """Where one sample's members sit inside a tar: data offsets, sizes, CRC32s, and the sample's byte span."""
     key: str
     names: list = field(default_factory=list)
     offsets: list = field(default_factory=list)
     sizes: list = field(default_factory=list)
+    crc32: list = field(default_factory=list)
     start: int = 0
     end: int = 0
 
+    def member(self, name: str) -> tuple:
+        """(offset, size, crc32) of one member."""
+        j = self.names.index(name)
+        return self.offsets[j], self.sizes[j], self.crc32[j]
 
-class TarClipWriter:
-    """Append clips (groups of members sharing a key) to one tar file, atomically published on close."""
+
+def sample_bytes(key: str, members: dict) -> int:
+    """Bytes a sample takes in a tar (headers, data and padding)."""
+    return sum(len(tar_header(f"{key}.{n}", len(d))) + len(d) + len(_pad(len(d))) for n, d in members.items())
+
+
+class TarSampleWriter:
+    """Append samples (groups of members sharing a key) to one tar file, atomically published on close."""
 
     def __init__(self, path):
         self.path = Path(path)
@@ -55,6 +69,7 @@ class TarClipWriter:
         self._f = self._ctx.__enter__()
         self._hash = hashlib.sha256()
         self.pos = 0
+        self.samples = 0
         self.clips = 0
 
     def _write(self, data: bytes):
@@ -62,18 +77,21 @@ class TarClipWriter:
         self._hash.update(data)
         self.pos += len(data)
 
-    def add_clip(self, key: str, members: dict) -> ClipEntry:
-        entry = ClipEntry(key=key, start=self.pos)
+    def add_sample(self, key: str, members: dict, clips: int = 1) -> SampleEntry:
+        """Write one sample; ``clips`` is how many clips it holds (for the shard's clip count)."""
+        entry = SampleEntry(key=key, start=self.pos)
         for name, data in members.items():
             hdr = tar_header(f"{key}.{name}", len(data))
             self._write(hdr)
             entry.names.append(name)
             entry.offsets.append(self.pos)
             entry.sizes.append(len(data))
+            entry.crc32.append(zlib.crc32(data))
             self._write(data)
             self._write(_pad(len(data)))
         entry.end = self.pos
-        self.clips += 1
+        self.samples += 1
+        self.clips += clips
         return entry
 
     def close(self) -> str:
@@ -98,9 +116,10 @@ class ShardInfo:
 
 
 class ShardSetWriter:
-    """Write clips into numbered shards ``<prefix>-000000.tar`` of at most ``max_clips`` / about ``max_bytes``.
+    """Write samples into numbered shards ``<subdir>/<prefix>-000000.tar`` of at most ``max_clips`` clips and
+    about ``max_bytes`` bytes (a sample larger than that still gets a shard of its own; a sample never spans two).
 
-    ``add_clip`` returns (shard index, ClipEntry); ``close`` returns the list of ShardInfo.
+    ``add_sample`` returns (shard path relative to ``folder``, SampleEntry); ``close`` returns the ShardInfo list.
     """
 
     def __init__(self, folder, prefix: str, max_clips: int = DEFAULT_MAX_CLIPS, max_bytes: int = DEFAULT_MAX_BYTES,
@@ -118,15 +137,15 @@ class ShardSetWriter:
     def _rel(self, k: int) -> str:
         return f"{self.subdir}/{self.prefix}-{k:06d}.tar"
 
-    def add_clip(self, key: str, members: dict):
-        size = sum(len(tar_header(f"{key}.{n}", len(d))) + len(d) + len(_pad(len(d))) for n, d in members.items())
+    def add_sample(self, key: str, members: dict, clips: int = 1):
+        size = sample_bytes(key, members)
         w = self._writer
-        if w is not None and w.clips > 0 and (w.clips >= self.max_clips or w.pos + size > self.max_bytes):
+        if w is not None and w.samples > 0 and (w.clips + clips > self.max_clips or w.pos + size > self.max_bytes):
             self._finish()
             w = None
         if w is None:
-            self._writer = TarClipWriter(self.folder / self._rel(len(self.shards)))
-        entry = self._writer.add_clip(key, members)
+            self._writer = TarSampleWriter(self.folder / self._rel(len(self.shards)))
+        entry = self._writer.add_sample(key, members, clips)
         return self._rel(len(self.shards)), entry
 
     def _finish(self):

@@ -1,4 +1,4 @@
-"""Clip format v1: write -> read round trip of every key, storage tolerances, selective decoding."""
+"""Clip format v2: write -> read round trip of every key, storage tolerances, selective decoding."""
 
 import json
 
@@ -9,6 +9,7 @@ import webdataset as wds
 import gwdata
 from gwdata import clip as clipfmt
 from gwdata import geometry
+from gwdata.segment import expand_segment
 from tests.clipfactory import make_clip, write_toy_dataset
 
 
@@ -29,7 +30,9 @@ def test_round_trip_every_key():
         assert d[k].dtype == np.float32
         np.testing.assert_array_equal(d[k], c[k].astype(np.float32))
     np.testing.assert_array_equal(d["ego_status_valid"], c["ego_status_valid"])
-    np.testing.assert_array_equal(np.isnan(d["ego_status"]), np.isnan(c["ego_status"]))
+    assert d["ego_status"].dtype == np.float32
+    np.testing.assert_array_equal(d["ego_status"], c["ego_status"])  # values; NaN (unknown) where NaN
+    assert np.isnan(d["ego_status"]).any() and (d["ego_status"] != 0).sum() >= 3  # the check sees both kinds
     np.testing.assert_array_equal(d["agents"]["boxes"], c["agents"]["boxes"])
     np.testing.assert_array_equal(d["agents"]["valid"], c["agents"]["valid"])
     assert list(d["agents"]["track_ids"]) == list(c["agents"]["track_ids"])
@@ -127,10 +130,10 @@ def test_plain_webdataset_reads_the_shards(tmp_path):
     ds = gwdata.open_dataset(tmp_path)
     keys = []
     for sample in wds.WebDataset(ds.shard_paths(), shardshuffle=False, empty_check=False):
-        c = clipfmt.decode_webdataset_sample(sample, fields=["meta", "depth"])
-        keys.append(sample["__key__"])
-        assert c["meta"]["key"] == sample["__key__"]
-        np.testing.assert_array_equal(c["depth"], ds[len(keys) - 1]["depth"])
+        for c in expand_segment(sample, fields=["meta", "depth"]):
+            assert c["meta"]["segment"] == sample["__key__"]
+            keys.append(c["meta"]["key"])
+            np.testing.assert_array_equal(c["depth"], ds[len(keys) - 1]["depth"])
     assert keys == ds.keys
 
 
@@ -157,7 +160,8 @@ def test_corrupt_member_names_shard_and_clip(tmp_path):
     off = row["member_offsets"][j]
     data[off:off + 64] = b"\0" * 64  # destroy the JPEG header
     shard.write_bytes(bytes(data))
-    with pytest.raises(GwdataError, match=r"toy-train-000000\.tar: clip toy_00001 cannot be decoded"):
+    with pytest.raises(GwdataError, match=r"toy-train-000000\.tar: clip toy_00001: member f2\.jpg fails its "
+                                          r"CRC32 check .*run gwdata manifest verify"):
         gwdata.open_dataset(tmp_path)[1]
 
 

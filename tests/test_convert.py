@@ -198,31 +198,66 @@ def test_sigkill_at_any_moment_then_resume_is_byte_identical(raw, tmp_path):
     assert not list(out.rglob("*.tmp-*"))
 
 
-def test_failure_isolation_and_retry(raw, tmp_path):
+def _failures(out):
+    return [json.loads(x) for x in (Path(out) / "failures.jsonl").read_text().splitlines()]
+
+
+def test_frame_failures_cost_only_their_clips_and_retry(raw, tmp_path):
+    """A truncated LiDAR file (observed frame 3 of scene-1) fails only the 4 clips observing it; a truncated
+    image (frame 9 of scene-2, only ever a future frame) is flagged unavailable in the 3 clips holding it. Both
+    are frame records, the exit code stays 0, and --retry-failed redoes just those scenes, rewriting only their
+    shards, to the bytes of a clean conversion."""
     root = _copy_raw(raw, tmp_path / "raw")
-    good = (root / "scene-1" / "lidar" / "3.npy").read_bytes()
-    (root / "scene-1" / "lidar" / "3.npy").write_bytes(good[:50])  # truncated
+    good_lidar = (root / "scene-1" / "lidar" / "3.npy").read_bytes()
+    good_image = (root / "scene-2" / "images" / "9.png").read_bytes()
+    (root / "scene-1" / "lidar" / "3.npy").write_bytes(good_lidar[:50])  # truncated
+    (root / "scene-2" / "images" / "9.png").write_bytes(good_image[:100])
     out = tmp_path / "out"
     r = subprocess.run(_cli(root, out), capture_output=True, text=True)
-    assert r.returncode == 1
-    assert "scene-1" in r.stdout and "3.npy" in r.stdout
-    lines = [json.loads(x) for x in (out / "failures.jsonl").read_text().splitlines()]
-    kinds = {x["scene"]: x["kind"] for x in lines}
-    assert kinds == {"scene-1": "error", "scene-short": "skip"}
-    err = next(x for x in lines if x["scene"] == "scene-1")
-    assert err["stage"] == "assemble" and "3.npy" in err["error"] and "Traceback" in err["traceback"]
-    m = json.loads((out / "manifest.json").read_text())
-    assert m["failed_scenes"] == ["scene-1"] and m["totals"]["clips"] == 10
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "frames failed: 2" in r.stdout and "4 clips not written" in r.stdout
+    lines = _failures(out)
+    assert [(x["scene"], x["kind"]) for x in lines] == [("scene-1", "frame"), ("scene-2", "frame"),
+                                                         ("scene-short", "skip")]
+    lidar, image = lines[0], lines[1]
+    assert lidar["file"].endswith("3.npy") and lidar["token"] == "scene-1-003" and lidar["reason"]
+    assert lidar["clips"] == [f"scene-1_CAM_scene-1-{c:03d}" for c in (3, 4, 5, 6)] and lidar["flagged"] == []
+    assert image["file"].endswith("9.png") and image["clips"] == []
+    assert image["flagged"] == [f"scene-2_CAM_scene-2-{c:03d}" for c in (5, 6, 7)]
+    ds = gwdata.open_dataset(out)
+    assert ds.manifest["totals"]["clips"] == 15 - 4 and "failed_scenes" not in ds.manifest
+    assert ds.manifest["frame_records"] == {"frame": 2, "warning": 0}
+    flagged = {c["meta"]["key"]: c["meta"]["available"]["image"] for c in ds if c["meta"]["scene"] == "scene-2"}
+    for key, k in zip(image["flagged"], (7, 6, 5)):  # frame 9 sits at clip index 7, 6, 5
+        assert flagged[key][k] is False and sum(flagged[key]) == 7
+    shards0 = {p.name: p.stat().st_ino for p in (out / "shards").glob("*scene-0*")}
     done_before = {p.name: p.stat().st_mtime_ns for p in (out / ".gwdata" / "done").iterdir()}
-    # fix the file; --retry-failed redoes only that scene
-    (root / "scene-1" / "lidar" / "3.npy").write_bytes(good)
+    # fix the files; --retry-failed redoes only the scenes with failed frames
+    (root / "scene-1" / "lidar" / "3.npy").write_bytes(good_lidar)
+    (root / "scene-2" / "images" / "9.png").write_bytes(good_image)
     s = convert("toy", str(root), out, OPTS, {"split": None, "cameras": None}, retry_failed=True, progress=False,
                 max_shard_clips=4)
-    assert s.converted == 1 and s.failed == 0
+    assert s.converted == 2 and s.failed == 0 and s.frames_failed == 0
     done_after = {p.name: p.stat().st_mtime_ns for p in (out / ".gwdata" / "done").iterdir()}
-    assert {k for k in done_after if done_before.get(k) != done_after[k]} == {"scene-1.json"}
+    assert {k for k in done_after if done_before.get(k) != done_after[k]} == {"scene-1.json", "scene-2.json"}
+    assert {p.name: p.stat().st_ino for p in (out / "shards").glob("*scene-0*")} == shards0  # not rewritten
     assert gwdata.open_dataset(out).manifest["totals"]["clips"] == 15
-    assert [json.loads(x)["scene"] for x in (out / "failures.jsonl").read_text().splitlines()] == ["scene-short"]
+    assert [x["scene"] for x in _failures(out)] == ["scene-short"]
+    fresh = tmp_path / "fresh"
+    subprocess.run(_cli(raw, fresh), check=True, capture_output=True)
+    _assert_same_output(out, fresh)
+
+
+def test_scene_level_failure_fails_the_scene(raw, tmp_path):
+    root = _copy_raw(raw, tmp_path / "raw")
+    (root / "scene-1" / "frames.json").write_text("{broken")
+    out = tmp_path / "out"
+    r = subprocess.run(_cli(root, out), capture_output=True, text=True)
+    assert r.returncode == 1 and "scene-1" in r.stdout and "frames.json" in r.stdout
+    err = next(x for x in _failures(out) if x["scene"] == "scene-1")
+    assert err["kind"] == "error" and err["stage"] == "load" and "Traceback" in err["traceback"]
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["failed_scenes"] == ["scene-1"] and m["totals"]["clips"] == 10
 
 
 def test_partition_and_merge_equal_the_whole(raw, converted, tmp_path):
@@ -295,15 +330,20 @@ def test_retry_failed_refuses_changed_options(raw, tmp_path):
 def test_every_scene_failing_prints_each_error_and_exits_1(raw, tmp_path):
     root = _copy_raw(raw, tmp_path / "raw")
     for scene in ("scene-0", "scene-1", "scene-2"):
-        (root / scene / "lidar" / "0.npy").write_bytes(b"")
+        (root / scene / "frames.json").write_bytes(b"")
     shutil.rmtree(root / "scene-short")
     r = subprocess.run(_cli(root, tmp_path / "out"), capture_output=True, text=True)
     assert r.returncode == 1, r.stderr
-    assert r.stdout.count("error: scene-") == 3 and r.stdout.count("file is empty") == 3
+    assert r.stdout.count("error: scene-") == 3 and r.stdout.count("cannot read frames table") == 3
     assert "no dataset written" in r.stdout and not (tmp_path / "out" / "manifest.json").exists()
     assert len((tmp_path / "out" / "failures.jsonl").read_text().splitlines()) == 3
 
 
-def test_size_and_native_res_exclude_each_other():
-    with pytest.raises(ValueError, match="exclude each other"):
+def test_size_options_exclude_each_other_and_default_to_518x294():
+    with pytest.raises(GwdataError, match="exclude each other"):
         ClipOptions(size=(518, 294), native_res=True)
+    with pytest.raises(GwdataError, match="--native-aspect"):
+        ClipOptions(size=(518, 294), native_aspect=True)
+    assert ClipOptions().output_size == (518, 294)  # every source's default: they mix without reconverting
+    assert ClipOptions(width=112).output_size == (112, 56)
+    assert ClipOptions(native_aspect=True).output_size is None

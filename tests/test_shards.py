@@ -31,20 +31,25 @@ def test_tar_members_are_normalised(tmp_path):
     with tarfile.open(tmp_path / "shards/toy-train-000000.tar") as tf:
         ms = tf.getmembers()
     assert ms and all(m.mtime == 0 and m.uid == 0 and m.gid == 0 and m.uname == "" and m.mode == 0o644 for m in ms)
-    assert ms[0].name == "toy_00000.meta.json"
+    assert ms[0].name == "seg_toy_00000.segment.json"
 
 
 def test_shard_rotation_by_clips_and_bytes(tmp_path):
     w = ShardSetWriter(tmp_path, "x", max_clips=2, max_bytes=10_000)
     for i in range(5):
-        w.add_clip(f"k{i}", {"a.bin": b"\1" * 3000})
+        w.add_sample(f"k{i}", {"a.bin": b"\1" * 3000})
     shards = w.close()
     assert [s.clips for s in shards] == [2, 2, 1]
+    # a sample holding several clips counts them all; it never spans two shards
+    w = ShardSetWriter(tmp_path / "seg", "s", max_clips=5, max_bytes=1 << 20)
+    for i, n in enumerate([3, 2, 4, 1, 1]):
+        w.add_sample(f"k{i}", {"a.bin": b"\1" * 100}, clips=n)
+    assert [s.clips for s in w.close()] == [5, 5, 1]
     assert all(s.bytes <= 10_000 + 4096 for s in shards)
     # a single clip larger than max_bytes still gets its own shard, never an empty one
     w = ShardSetWriter(tmp_path / "big", "y", max_clips=10, max_bytes=100)
-    w.add_clip("k0", {"a.bin": b"\1" * 1000})
-    w.add_clip("k1", {"a.bin": b"\1" * 1000})
+    w.add_sample("k0", {"a.bin": b"\1" * 1000})
+    w.add_sample("k1", {"a.bin": b"\1" * 1000})
     assert [s.clips for s in w.close()] == [1, 1]
     assert ShardSetWriter(tmp_path / "none", "z").close() == []
     assert not (tmp_path / "none").exists()
@@ -59,7 +64,7 @@ def test_killed_writer_leaves_no_partial_shard(tmp_path):
         from gwdata.shards import ShardSetWriter
         w = ShardSetWriter({str(tmp_path)!r}, "kill", max_clips=200)
         for i in range(10 ** 7):
-            w.add_clip(f"k{{i}}", {{"a.bin": b"x" * 10000}})
+            w.add_sample(f"k{{i}}", {{"a.bin": b"x" * 10000}})
             if i == 250:
                 print("writing", flush=True)
         """)
@@ -121,7 +126,7 @@ def test_bad_manifest_errors_name_the_file(tmp_path):
     with pytest.raises(GwdataError, match="manifest.json: manifest is not valid JSON"):
         mf.load_manifest(tmp_path)
     (tmp_path / "manifest.json").write_text('{"schema_version": "other"}')
-    with pytest.raises(GwdataError, match="not a gwdata.manifest/1"):
+    with pytest.raises(GwdataError, match="not a gwdata.manifest/2"):
         mf.load_manifest(tmp_path)
 
 

@@ -34,9 +34,13 @@ COMMON_CONVERT_OPTIONS = [
     click.Option(["--stride"], default=1, show_default=True, type=click.IntRange(1),
                  help="Frames between clip starts."),
     click.Option(["--width"], default=518, show_default=True, type=click.IntRange(14),
-                 help="Output width; height is the multiple of 14 nearest the source aspect."),
+                 help="Output width; the height is the multiple of 14 nearest width x 9/16 (518 -> 294), the "
+                      "same for every source, so default conversions mix."),
     click.Option(["--size"], default=None, callback=_size,
-                 help="One fixed output size WxH for every source (crop about the principal point, resize)."),
+                 help="Output size WxH instead of --width (crop about the principal point to that aspect, "
+                      "then resize)."),
+    click.Option(["--native-aspect"], is_flag=True,
+                 help="Height from the camera's native aspect instead of 16:9 (sources then differ in size)."),
     click.Option(["--native-res"], is_flag=True, help="Keep native resolution (only the centring crop)."),
     click.Option(["--max-depth"], default=150.0, show_default=True, type=float, help="Far depth cap, metres."),
     click.Option(["--min-depth"], default=1.0, show_default=True, type=float, help="Near LiDAR cut, metres."),
@@ -64,14 +68,20 @@ def _run_convert(source_name, **kw):
                           "exclude each other")
     clip_options = ClipOptions(n_obs=kw["obs_frames"], n_fut=kw["future_frames"], step_s=kw["step"],
                                stride=kw["stride"], width=kw["width"], size=kw["size"], native_res=kw["native_res"],
+                               native_aspect=kw["native_aspect"],
                                min_depth=kw["min_depth"], max_depth=kw["max_depth"],
                                require_trajectory=kw["require_trajectory"])
     source_options = {"split": kw["split"], "cameras": kw["cameras"]}
     source_options.update({k: v for k, v in kw.items() if k not in _COMMON_NAMES})
-    summary = convert(source_name, kw["root"], kw["out"], clip_options, source_options, workers=kw["workers"],
-                      overwrite=kw["overwrite"], retry_failed=kw["retry_failed"], partition=kw["partition"],
-                      limit_scenes=kw["limit_scenes"], max_shard_clips=kw["shard_clips"],
-                      max_shard_bytes=kw["shard_bytes"], progress=not kw["no_progress"], echo=click.echo)
+    try:
+        summary = convert(source_name, kw["root"], kw["out"], clip_options, source_options, workers=kw["workers"],
+                          overwrite=kw["overwrite"], retry_failed=kw["retry_failed"], partition=kw["partition"],
+                          limit_scenes=kw["limit_scenes"], max_shard_clips=kw["shard_clips"],
+                          max_shard_bytes=kw["shard_bytes"], progress=not kw["no_progress"], echo=click.echo)
+    except KeyboardInterrupt:  # the workers are stopped; every finished scene is kept for the rerun
+        from gwdata.convert import INTERRUPTED
+        click.echo(INTERRUPTED, err=True)
+        sys.exit(130)
     for line in summary.lines():
         click.echo(line)
     if summary.manifest is not None:

@@ -1,0 +1,209 @@
+"""Clip format v2 storage: a webdataset sample is a *segment*, and clips are windows into it.
+
+A segment is a run of consecutive frames of one (scene, camera, phase chain) with each frame's image and depth
+stored once, plus the small members of every clip that lies inside it. A clip of F frames starting at segment
+frame ``a`` reads frames ``a .. a+F-1``. Long chains are cut into overlapping segments (at most
+:data:`MAX_SEGMENT_FRAMES` frames, and within the shard limits) so that a clip always lies inside one segment
+and a segment never spans two shards.
+
+Members of one segment sample (key = ``segment.json``'s ``key``)::
+
+    segment.json         the segment meta (canonical JSON): frames, availability, and the clips inside
+    f<j>.jpg             segment frame j's RGB image (JPEG q95); absent when unavailable
+    f<j>.depth.png       segment frame j's depth (16-bit PNG, 1/256 m); absent when unavailable
+    c<n>.meta.json       clip n's meta (the decoded clip's ``meta``)
+    c<n>.geom.npz        clip n's small arrays (as in :func:`gwdata.clip.assemble_members`)
+
+A clip's member names as the clip decoder sees them (``meta.json``, ``geom.npz``, ``f<i>.jpg``,
+``f<i>.depth.png`` with i counted inside the clip) map onto these: :meth:`Segment.clip_members`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+from . import clip as clipfmt
+
+SEGMENT_MEMBER = "segment.json"
+MAX_SEGMENT_FRAMES = 128  # decoded, a 518x294 segment is ~140 MB; overlap costs (F-1)/128 of a long chain
+MEMBER_OVERHEAD = 1024     # tar header plus worst-case padding, for the segment size limit
+
+
+def _json(obj) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def clip_member(n: int, name: str) -> str:
+    return f"c{n}.{name}"
+
+
+@dataclass
+class Segment:
+    """One finished segment: its meta, its members in stored order, and its clips' metas."""
+    key: str
+    meta: dict
+    members: dict
+    clip_metas: list = field(default_factory=list)
+
+    @property
+    def n_clips(self) -> int:
+        return len(self.clip_metas)
+
+    def clip_members(self, n: int) -> dict:
+        """{clip-local member name: segment member name} of clip n, in the clip decoder's member order."""
+        return clip_member_map(self.meta, n)
+
+
+def clip_member_map(segment_meta: dict, n: int) -> dict:
+    """{clip-local member name: segment member name} of clip n of a segment (from its ``segment.json``)."""
+    c = segment_meta["clips"][n]
+    a, F = c["start"], segment_meta["n_obs"] + segment_meta["n_fut"]
+    out = {"meta.json": clip_member(n, "meta.json"), "geom.npz": clip_member(n, "geom.npz")}
+    for i in range(F):
+        if segment_meta["image_available"][a + i]:
+            out[clipfmt.image_member(i)] = clipfmt.image_member(a + i)
+    for i in range(F):
+        if segment_meta["depth_available"][a + i]:
+            out[clipfmt.depth_member(i)] = clipfmt.depth_member(a + i)
+    return out
+
+
+def _same(x, y) -> bool:
+    return x is y or x == y
+
+
+class SegmentBuilder:
+    """Group encoded clips (member dicts of :func:`gwdata.clip.assemble_members`) into segments.
+
+    A clip joins the open segment when it continues it: same source, split, scene, camera, size and frame
+    counts, its first frame is a frame of the segment, and every frame it shares with the segment has the same
+    token, timestamp and stored bytes. Otherwise (or when the segment would exceed ``max_frames`` frames,
+    ``max_clips`` clips or about ``max_bytes`` bytes) the open segment is finished and the clip starts a new one,
+    so consecutive clips of a chain overlap the new segment by up to F - 1 frames. Deterministic.
+    """
+
+    def __init__(self, max_frames: int = MAX_SEGMENT_FRAMES, max_clips: int = 1 << 62, max_bytes: int = 1 << 62):
+        self.max_frames = max_frames
+        self.max_clips = max_clips
+        self.max_bytes = max_bytes
+        self._open = None
+
+    def add(self, members: dict) -> list:
+        """Add one clip; returns the segments this finished (zero or one)."""
+        meta = json.loads(members["meta.json"])
+        F = meta["n_obs"] + meta["n_fut"]
+        frames = [(members.get(clipfmt.image_member(i)), members.get(clipfmt.depth_member(i))) for i in range(F)]
+        small = {"meta.json": members["meta.json"], "geom.npz": members["geom.npz"]}
+        done = []
+        s = self._open
+        if s is not None and not s.accepts(meta, frames, small, self):
+            done.append(s.finish())
+            s = self._open = None
+        if s is None:
+            s = self._open = _OpenSegment(meta)
+        s.append(meta, frames, small)
+        return done
+
+    def close(self) -> list:
+        """Finish the open segment; returns it as a one-element list (empty when nothing is open)."""
+        s, self._open = self._open, None
+        return [s.finish()] if s is not None else []
+
+
+class _OpenSegment:
+    IDENT = ("source", "split", "scene", "camera", "image_hw", "n_obs", "n_fut", "step_s")
+
+    def __init__(self, first_meta: dict):
+        self.key = clipfmt.sanitize_key(f"seg_{first_meta['key']}")
+        self.ident = {k: first_meta[k] for k in self.IDENT}
+        self.tokens, self.times, self.frames, self.pos = [], [], [], {}
+        self.clips = []  # (clip meta, start, geom bytes)
+        self.bytes = 0
+
+    def _start_of(self, meta, frames):
+        """The segment frame the clip starts at when it continues this segment, else None."""
+        if any(meta[k] != v for k, v in self.ident.items()):
+            return None
+        a = self.pos.get(str(meta["frame_tokens"][0]))
+        if a is None:
+            return None
+        for i in range(min(len(self.tokens) - a, len(frames))):
+            if self.tokens[a + i] != str(meta["frame_tokens"][i]) or self.times[a + i] != meta["timestamps_us"][i] \
+                    or not all(_same(x, y) for x, y in zip(self.frames[a + i], frames[i])):
+                return None
+        return a
+
+    def _new_bytes(self, a, frames, small) -> int:
+        new = frames[len(self.tokens) - a:] if a is not None else frames
+        return sum(len(d) + MEMBER_OVERHEAD for f in new for d in f if d is not None) + \
+            sum(len(d) + MEMBER_OVERHEAD for d in small.values())
+
+    def accepts(self, meta, frames, small, limits: SegmentBuilder) -> bool:
+        a = self._start_of(meta, frames)
+        if a is None:
+            return False
+        return (max(len(self.tokens), a + len(frames)) <= limits.max_frames and len(self.clips) < limits.max_clips
+                and self.bytes + self._new_bytes(a, frames, small) <= limits.max_bytes)
+
+    def append(self, meta, frames, small):
+        a = self._start_of(meta, frames) if self.tokens else 0
+        self.bytes += self._new_bytes(a, frames, small)
+        for i in range(len(self.tokens) - a, len(frames)):
+            tok = str(meta["frame_tokens"][i])
+            if tok in self.pos:  # a token twice in one chain: no continuation is well defined
+                raise ValueError(f"clip {meta['key']}: frame token {tok!r} appears twice in one segment")
+            self.pos[tok] = len(self.tokens)
+            self.tokens.append(tok)
+            self.times.append(int(meta["timestamps_us"][i]))
+            self.frames.append(frames[i])
+        self.clips.append((meta, a, small["geom.npz"]))
+
+    def finish(self) -> Segment:
+        clips_meta, stored = [], []
+        for n, (meta, a, geom) in enumerate(self.clips):
+            meta = dict(meta, schema_version=clipfmt.SCHEMA_VERSION, segment=self.key, segment_start=a)
+            clips_meta.append(meta)
+            stored.append((n, _json(meta), geom))
+        seg_meta = {
+            "schema_version": clipfmt.SCHEMA_VERSION, "kind": "segment", "key": self.key, **self.ident,
+            "frame_tokens": list(self.tokens), "timestamps_us": list(self.times),
+            "image_available": [f[0] is not None for f in self.frames],
+            "depth_available": [f[1] is not None for f in self.frames],
+            "clips": [{"key": m["key"], "start": a, "member": f"c{n}"} for n, (m, a, _) in enumerate(self.clips)],
+        }
+        members = {SEGMENT_MEMBER: _json(seg_meta)}
+        for j, (jpg, png) in enumerate(self.frames):
+            if jpg is not None:
+                members[clipfmt.image_member(j)] = jpg
+            if png is not None:
+                members[clipfmt.depth_member(j)] = png
+        for n, meta_bytes, geom in stored:
+            members[clip_member(n, "meta.json")] = meta_bytes
+            members[clip_member(n, "geom.npz")] = geom
+        return Segment(self.key, seg_meta, members, clips_meta)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Plain webdataset
+
+
+def is_segment_sample(sample: dict) -> bool:
+    return SEGMENT_MEMBER in sample
+
+
+def expand_segment(sample: dict, fields=None, frames=None):
+    """Yield the clip dicts of one plain ``webdataset.WebDataset`` sample (a segment), in stored order.
+
+    Each frame's image and depth is decoded once however many clips hold it. ``fields``/``frames`` as in
+    :func:`gwdata.open_dataset`. The clips equal ``open_dataset(...)[i]`` for the same fields (no CRC check
+    here: plain webdataset reads the tar sequentially; ``gwdata manifest verify`` checks whole shards).
+    """
+    if not is_segment_sample(sample):
+        raise ValueError(f"sample {sample.get('__key__')!r} has no {SEGMENT_MEMBER}: not a gwdata.clip/2 segment "
+                         "(a gwdata.clip/1 dataset must be reconverted)")
+    seg_meta = json.loads(sample[SEGMENT_MEMBER])
+    cache = {}
+    for n in range(len(seg_meta["clips"])):
+        members = {local: sample[stored] for local, stored in clip_member_map(seg_meta, n).items()}
+        yield clipfmt.decode_clip(members, fields=fields, frames=frames, cache=cache)
