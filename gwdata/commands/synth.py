@@ -9,7 +9,8 @@ import click
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Dataset root to write.")
 @click.option("--scenes", default=2, show_default=True, type=click.IntRange(1), help="Scenes (logs) to write.")
 @click.option("--seed", default=0, show_default=True, help="Synthetic world seed.")
-@click.option("--scale", default=None, type=float, help="Image scale of the native camera (default: small).")
+@click.option("--scale", default=None, type=click.FloatRange(min=0.02, max=4.0),
+              help="Image scale of the native camera, 0.02 to 4 (default: small).")
 def synth(source, out, scenes, seed, scale):
     """Write the synthetic ground-truth world in SOURCE's native on-disk layout (no download needed)."""
     from gwdata.synth.native import write_native
