@@ -1,13 +1,18 @@
-"""``gwdata inspect PATH``: a dataset's manifest summary and one clip's keys, shapes and value ranges."""
+"""``gwdata inspect PATH``: a dataset's manifest summary and one clip's keys, shapes and value ranges, or a mix
+manifest's sources, weights, clips per epoch, repeats and plan."""
 
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import click
 import numpy as np
 
 from ..errors import GwdataError
+
+MIX_SCHEMA_PREFIX = "gwdata.mix/"
 
 def _describe(name, v) -> str:
     if isinstance(v, np.ndarray):
@@ -19,13 +24,70 @@ def _describe(name, v) -> str:
     return f"{name:18s} {type(v).__name__}"
 
 
+def _mix_doc(path: Path):
+    """The parsed JSON of ``path`` when it is a mix manifest (by its schema_version), else None."""
+    if not path.is_file() or path.name == "manifest.json":
+        return None
+    try:
+        doc = json.loads(path.read_bytes())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    ok = isinstance(doc, dict) and str(doc.get("schema_version", "")).startswith(MIX_SCHEMA_PREFIX)
+    return doc if ok else None
+
+
+def _inspect_mix(path: Path, world_size, batch_size) -> bool:
+    """Print a mix manifest's sources and plan; True when every source manifest is there and unchanged."""
+    from ..mix import load_mix
+    from ..shards import file_sha256
+
+    m = load_mix(path)
+    d = m.doc
+    click.echo(f"mix {path}: {m.k} source{'s' if m.k != 1 else ''}, split {d.get('split', '?')}, seed {m.seed}, "
+               f"epoch {m.epoch_clips} clips")
+    if d.get("clip_format"):
+        click.echo("format: " + json.dumps(d["clip_format"], sort_keys=True))
+    click.echo("sources (manifest paths relative to the mix file):")
+    w = max(len(n) for n in m.names)
+    intact = True
+    for src, p in zip(m.sources, m.source_paths()):
+        try:
+            same = file_sha256(p) == src.get("sha256")
+            state = "unchanged" if same else "CHANGED since the mix was written: rerun gwdata mix"
+        except GwdataError:
+            same, state = False, "MISSING"
+        intact &= same
+        click.echo(f"  {src['name']:<{w}}  {src['manifest']}  ({state})")
+    for line in m.plan_lines(world_size, batch_size):
+        click.echo(line)
+    return intact
+
+
 @click.command()
 @click.argument("path", type=click.Path(exists=True))
-@click.option("--clip", "clip_index", default=0, show_default=True, help="Which clip to show.")
-def inspect(path, clip_index):
-    """Print a converted dataset's manifest summary and one clip's keys, shapes and value ranges."""
+@click.option("--clip", "clip_index", default=0, show_default=True, help="Which clip to show (datasets).")
+@click.option("--world-size", type=click.IntRange(min=1), default=None,
+              help="Mix manifests: also show how an epoch splits into batches over this many ranks.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None,
+              help="Mix manifests: the per-rank batch size for --world-size.")
+def inspect(path, clip_index, world_size, batch_size):
+    """Print a converted dataset's manifest summary and one clip's keys, shapes and value ranges.
+
+    PATH is a dataset folder (or its manifest.json) or a mix manifest written by gwdata mix: then the sources
+    (with whether each manifest is unchanged), weights, clips per epoch, repeats and the loader plan. Exit code 1
+    when a mix source is missing or changed.
+    """
     import gwdata
 
+    if (world_size is None) != (batch_size is None):
+        raise click.UsageError("give --world-size and --batch-size together")
+    p = Path(path)
+    if _mix_doc(p) is not None:
+        if not _inspect_mix(p, world_size, batch_size):
+            sys.exit(1)
+        return
+    if world_size is not None:
+        raise click.UsageError("--world-size and --batch-size apply to mix manifests only")
     ds = gwdata.open_dataset(path)
     m = ds.manifest
     click.echo(f"{m['source']} / {m['split']}: {m['totals']['clips']} clips in {m['totals']['shards']} shards, "
