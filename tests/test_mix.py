@@ -73,15 +73,37 @@ def test_parse_ratio_positional_and_named():
 
 
 @pytest.mark.parametrize("text,needle", [
-    ("10:10:1", "3 part(s) but 4"), ("10:10:0:1", "must be positive"), ("10:x:1:1", "not a number"),
+    ("10:10:1", "3 part(s) but 4"), ("10:10:0:1", "is 0: leave that source out"), ("10:x:1:1", "not a number"),
     ("openscene=10,nuscenes=10,paralleldomain=1", "no weight for realdrivesim"),
     ("openscene=10,nuscene=10,paralleldomain=1,realdrivesim=1", "'nuscene', which is not a source"),
     ("openscene=10,openscene=1,nuscenes=1,paralleldomain=1,realdrivesim=1", "twice"),
-    ("openscene=10,10", "not NAME=WEIGHT"), ("-1:1:1:1", "must be positive")])
+    ("openscene=10,10", "not NAME=WEIGHT"), ("-1:1:1:1", "is negative"), ("1:-0.5:1:1", "is negative"),
+    ("1e1001:1:1:1", "exponents beyond"), ("inf:1:1:1", "not a number")])
 def test_parse_ratio_errors(text, needle):
     with pytest.raises(M.MixError) as e:
         M.parse_ratio(text, ["openscene", "nuscenes", "paralleldomain", "realdrivesim"])
     assert needle in str(e.value)
+    if "negative" in needle:  # the hint for 0 (leave the source out) is not the hint for a negative weight
+        assert "leave" not in str(e.value)
+
+
+def test_help_and_behaviour_agree_on_number_forms(data, tmp_path):
+    """Every number form the --ratio help names is accepted; extreme exponents give the approximation the help
+    promises (every source keeps a share), not an error."""
+    help_text = " ".join(CliRunner().invoke(cli, ["mix", "--help"]).output.split())
+    srcs = [data / n for n, _ in SOURCES]
+    for example, ratio in (("1.5", [3, 2, 2, 2]), ("2e-3", [1, 500, 500, 500]), ("3/2", [3, 2, 2, 2])):
+        assert example in help_text
+        code, text = _run([*srcs, "--ratio", f"{example}:1:1:1", "--out", tmp_path / "f.mix.json"])
+        assert code == 0 and M.load_mix(tmp_path / "f.mix.json").ratio == ratio, text
+    assert "1e400" in help_text and "approximated" in help_text
+    code, text = _run([*srcs, "--ratio", "1e400:1:1:1", "--out", tmp_path / "big.mix.json"])
+    assert code == 0, text
+    mix = M.load_mix(tmp_path / "big.mix.json")
+    assert mix.period == M.MAX_PERIOD and min(mix.ratio) == 1 and not mix.doc["ratio_exact"]
+    assert "needs a period over 1000000" in text
+    ints, exact = M.integer_ratio([Fraction(10) ** 400, 1, 1, 1])
+    assert not exact and ints == [M.MAX_PERIOD - 3, 1, 1, 1]
 
 
 def test_integer_ratio_exact_and_capped():
@@ -263,6 +285,21 @@ def test_command_errors(data, tmp_path):
     _one_line_error(*_run([tmp_path / "nothing", "--ratio", "1", "--out", out]), "no manifest.json")
     _one_line_error(*_run([*srcs, "--ratio", "10:10:1:1", "--out", out, "--split", "val"]),
                     "not split 'val'", "openscene")
+    assert not out.exists()
+
+
+def test_same_clips_twice_are_refused(data, tmp_path):
+    """The same dataset converted twice (here: copied under another folder) shares every clip key."""
+    import shutil
+    shutil.copytree(data / "nuscenes", tmp_path / "nuscenes_again")
+    out = tmp_path / "x.mix.json"
+    _one_line_error(*_run([data / "openscene", data / "nuscenes", tmp_path / "nuscenes_again", "--ratio", "1:1:1",
+                           "--out", out]),
+                    "share 24 clip keys", "'nuscenes_00000'", "nuscenes_again", "converted twice")
+    # sizes differ too: the duplicate is what the user is told about, not a reconversion to one size
+    write_toy_dataset(tmp_path / "nuscenes_small", 24, source="nuscenes", hw=(20, 30))
+    _one_line_error(*_run([data / "nuscenes", tmp_path / "nuscenes_small", "--ratio", "1:1", "--out", out]),
+                    "share 24 clip keys")
     assert not out.exists()
 
 

@@ -11,7 +11,10 @@ import click
 @click.argument("manifests", nargs=-1, required=True, type=click.Path())
 @click.option("--ratio", required=True,
               help="Weights: positional '10:10:1:1' (manifest order) or named 'openscene=10,nuscenes=10,...' "
-                   "(names are the manifests' source fields). Integers, decimals or fractions.")
+                   "(names are the manifests' source fields). Each a positive number: integer, decimal (1.5, "
+                   "2e-3, 1e400) or fraction (3/2); 0 is refused (leave the source out). The weights are reduced "
+                   "to the smallest integer ratio; one needing a period over 1,000,000 clips is approximated, "
+                   "and the plan prints how far.")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False),
               help="Mix manifest to write, e.g. manifests/stage1.mix.json.")
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0, (1 << 63) - 1),
@@ -26,8 +29,9 @@ import click
 def mix(manifests, ratio, out, seed, epoch_clips, epoch_source, split):
     """Mix converted datasets at an exact ratio: write a mix manifest for gwdata.mix.MixDataset.
 
-    MANIFESTS are dataset folders or their manifest.json files. Every prefix of every epoch holds each source
-    within one clip of its weight; small sources repeat with a fresh order per pass.
+    MANIFESTS are dataset folders or their manifest.json files, each a different dataset: sources sharing clip
+    keys (one dataset converted twice) are refused. Every prefix of every epoch holds each source within one clip
+    of its weight; small sources repeat with a fresh order per pass. `gwdata inspect OUT` shows the plan again.
     """
     from .. import mix as mixlib
 

@@ -8,6 +8,9 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from ..atomic import write_json_atomic
 from ..manifest import load_manifest, resolve_manifest_path
@@ -74,6 +77,28 @@ def check_formats(manifests, names) -> list:
     return notes
 
 
+def _index_keys(m: dict):
+    path = Path(m["_path"]).parent / m["index"]["path"]
+    try:
+        return pq.read_table(path, columns=["key"]).column("key")
+    except (OSError, pa.ArrowInvalid, KeyError) as e:
+        raise MixError(f"clip index cannot be read ({e})", path) from None
+
+
+def check_distinct_clips(manifests, names) -> None:
+    """Raise MixError when two sources hold clips with the same key (e.g. one dataset converted twice, or given
+    as two partitions and their merge): the mix would weight those clips twice and repeat them within a pass."""
+    keys = [_index_keys(m) for m in manifests]
+    for j in range(1, len(keys)):
+        for i in range(j):
+            shared = pc.filter(keys[j], pc.is_in(keys[j], value_set=keys[i]))
+            if len(shared):
+                a, b = manifests[i]["_path"], manifests[j]["_path"]
+                raise MixError(f"sources {names[i]} ({a}) and {names[j]} ({b}) share {len(shared)} clip keys "
+                               f"(e.g. {shared[0].as_py()!r}): the same dataset converted twice? Give each "
+                               f"dataset once")
+
+
 def build_mix(manifests, ratio, out, seed: int = 0, epoch_clips=None, epoch_source=None, split=None) -> dict:
     """The mix manifest dict for ``manifests`` (dataset folders or manifest.json paths) mixed at ``ratio``.
 
@@ -120,6 +145,7 @@ def build_mix(manifests, ratio, out, seed: int = 0, epoch_clips=None, epoch_sour
         if n <= 0:
             raise MixError("dataset has no clips", p)
         clips.append(n)
+    check_distinct_clips(loaded, names)  # before the format check: a twice-converted dataset may differ in size
     notes = check_formats(loaded, names)
     if split_note:
         notes.append(split_note)

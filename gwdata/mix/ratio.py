@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 from fractions import Fraction
 
 import numpy as np
@@ -12,13 +13,18 @@ from .errors import MixError
 
 #: longest schedule period (sum of the integer ratio); ratios needing more are approximated (and reported).
 MAX_PERIOD = 1_000_000
+#: largest decimal exponent a --ratio part may carry (1e400 is fine; 1e999999999 would exhaust memory).
+MAX_EXPONENT = 1000
+_EXPONENT = re.compile(r"[eE]\s*([-+]?\d+)\s*$")
 
 
 def parse_ratio(text: str, names) -> list:
     """``"10:10:1:1"`` (positional) or ``"openscene=10,nuscenes=10,..."`` (named) -> one Fraction per source.
 
-    Parts may be integers, decimals or fractions (``1.5``, ``3/2``); they must be positive. Named parts are
-    matched to ``names`` (the manifests' ``source`` fields) case-insensitively; every source needs one.
+    Parts are positive numbers written as integers, decimals (``1.5``, ``2.5e-3``, ``1e400``) or fractions
+    (``3/2``), parsed exactly; exponents beyond +-1000 are refused. Named parts are matched to ``names`` (the
+    manifests' ``source`` fields) case-insensitively; every source needs one. See :func:`integer_ratio` for how
+    they become the integer schedule.
     """
     names = [str(n) for n in names]
     text = str(text).strip()
@@ -26,12 +32,20 @@ def parse_ratio(text: str, names) -> list:
         raise MixError("--ratio is empty")
 
     def num(part, what):
+        text = part.strip()
+        m = _EXPONENT.search(text)
+        if m and abs(int(m.group(1))) > MAX_EXPONENT:  # Fraction would build a number of that many digits
+            raise MixError(f"--ratio part {what!r}: exponents beyond +-{MAX_EXPONENT} are not accepted")
         try:
-            v = Fraction(part.strip())
+            v = Fraction(text)
         except (ValueError, ZeroDivisionError):
-            raise MixError(f"--ratio part {what!r} is not a number") from None
-        if v <= 0:
-            raise MixError(f"--ratio part {what!r} must be positive (leave a source out instead of giving it 0)")
+            raise MixError(f"--ratio part {what!r} is not a number (integers, decimals such as 1.5 or 2e-3, "
+                           f"or fractions such as 3/2)") from None
+        if v == 0:
+            raise MixError(f"--ratio part {what!r} is 0: leave that source out of the mix instead")
+        if v < 0:
+            raise MixError(f"--ratio part {what!r} is negative: weights are relative shares, each above 0 "
+                           f"(e.g. 10:10:1:1)")
         return v
 
     if "=" not in text:
@@ -95,8 +109,8 @@ def integer_ratio(fracs, max_period=None):
         out[order[i % len(order)]] += 1
         left -= 1
         i += 1
-    while left < 0:
-        j = max(range(len(out)), key=lambda i: (out[i] - ideal[i], -i))
+    while left < 0:  # take back from the parts above 1 that gained most over their ideal share
+        j = max((i for i in range(len(out)) if out[i] > 1), key=lambda i: (out[i] - ideal[i], -i))
         out[j] -= 1
         left += 1
     g = math.gcd(*out)
