@@ -57,7 +57,12 @@ class BackboneConfig:
 class HeadsConfig:
     """Camera head (trunk of ``camera_trunk_depth`` blocks, ``camera_iters`` refinements, adaLN) and the DPT
     depth/point heads. ``dpt_down_ratio`` > 1 predicts at 1/ratio of the input resolution and upsamples the
-    raw maps bilinearly to full size before the activations (cheap heads for CPU tests); 1 = VGGT."""
+    raw maps bilinearly to full size before the activations (cheap heads for CPU tests); 1 = VGGT.
+
+    ``geometry_scale``: the one place metric units are scaled (DVGT's gt_scale_factor). Heads predict depth,
+    points and camera translations in units of 1/geometry_scale metres (0.1: decametres, so typical driving
+    depths sit near the activations' unit range); the model returns metres and the losses compare in the
+    heads' units."""
 
     dpt_features: int = 256
     dpt_out_channels: list = field(default_factory=lambda: [256, 512, 1024, 1024])
@@ -66,6 +71,7 @@ class HeadsConfig:
     camera_trunk_depth: int = 4
     camera_iters: int = 4
     camera_num_heads: int = 16
+    geometry_scale: float = 0.1
 
 
 @dataclass
@@ -213,6 +219,8 @@ class GeoWorldADConfig:
         _require(h.dpt_features > 0 and h.dpt_features % 2 == 0, "heads.dpt_features must be positive and even")
         _require(h.dpt_down_ratio >= 1 and h.dpt_frames_chunk >= 1, "heads.dpt_down_ratio and "
                                                                     "heads.dpt_frames_chunk must be >= 1")
+        _require(math.isfinite(h.geometry_scale) and h.geometry_scale > 0,
+                 f"heads.geometry_scale must be > 0, got {h.geometry_scale}")
         _require(h.camera_trunk_depth >= 1 and h.camera_iters >= 1, "heads.camera_trunk_depth and "
                                                                     "heads.camera_iters must be >= 1")
         two_c = 2 * self.token_width
@@ -276,7 +284,7 @@ def _tiny() -> GeoWorldADConfig:
         optim=OptimConfig(lr_stage1=1e-3, lr_stage2=1e-3, lr_stage3=3e-4, weight_decay=0.0, warmup_steps=10,
                           grad_clip=1.0),
         train=TrainConfig(steps_stage1=40, steps_world=40, steps_plan=40, steps_stage3=40, batch_size=2,
-                          log_every=10, ckpt_every=20, keep_last=3),
+                          log_every=1, ckpt_every=20, keep_last=3),
     )
 
 

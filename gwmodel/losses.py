@@ -8,8 +8,10 @@ part of the graph even when nothing is valid (an exact 0 built from the predicti
   ``loss.min_valid_pixels`` valid pixels is dropped whole;
 - non-finite targets are masked, never propagated.
 
-Depth and point maps are metric (metres, each frame's own camera coordinates, OpenCV). StreamVGGT's
-normalisation by the mean point norm is ``backbone.scale_normalize`` (off by default).
+Depth and point maps are metric (metres, each frame's own camera coordinates, OpenCV). Losses compare them, and
+camera translations, in the heads' units (metres x ``heads.geometry_scale``), so Huber's delta and the
+confidence balance alpha mean the same as in the official training; the plain ``errors`` are in metres.
+StreamVGGT's per-clip normalisation by the mean point norm is ``backbone.scale_normalize`` (off by default).
 """
 
 from __future__ import annotations
@@ -75,6 +77,13 @@ def huber(x: Tensor, delta: float) -> Tensor:
     return torch.where(a <= delta, 0.5 * x * x / delta, a - 0.5 * delta)
 
 
+def _pose_units(enc: Tensor, cfg: GeoWorldADConfig) -> Tensor:
+    """(9,) factors taking a metric pose encoding to the heads' units (translation x geometry_scale)."""
+    u = torch.ones(9, dtype=enc.dtype, device=enc.device)
+    u[:3] = cfg.heads.geometry_scale
+    return u
+
+
 def camera_loss(pose_enc_list: List[Tensor], gt: Tensor, valid: Tensor, cfg: GeoWorldADConfig) -> Tensor:
     """pose_enc_list: per refinement iteration (B, S, 9); gt (B, S, 9) (frame 0: identity encoding); valid
     (B, S) bool. Per iteration i of n: mean Huber over valid frames of t (3), quaternion (4), FoV (2), weighted
@@ -83,12 +92,13 @@ def camera_loss(pose_enc_list: List[Tensor], gt: Tensor, valid: Tensor, cfg: Geo
     valid = valid & torch.isfinite(gt).all(-1)
     if not bool(valid.any()):
         return _zero(*pose_enc_list)
-    g = gt[valid]
+    unit = _pose_units(gt, cfg)
+    g = (gt * unit)[valid]
     n = len(pose_enc_list)
     total = 0.0
     wt, wq, wf = lc.camera_component_weights
     for i, pred in enumerate(pose_enc_list):
-        h = huber(pred[valid] - g, lc.huber_delta)
+        h = huber((pred * unit)[valid] - g, lc.huber_delta)
         stage = wt * h[:, :3].mean() + wq * h[:, 3:7].mean() + wf * h[:, 7:].mean()
         total = total + lc.camera_gamma ** (n - 1 - i) * stage
     return total / n
@@ -158,7 +168,8 @@ def _gradient_term(pred: Tensor, gt: Tensor, conf: Tensor, mask: Tensor, scales:
 def regression_loss(pred: Tensor, conf: Tensor, gt: Tensor, mask: Tensor, cfg: GeoWorldADConfig) -> Tensor:
     """Confidence-weighted dense regression (GeoWorldAD eqs. for L_depth / L_pmap / L_wm).
 
-    pred, gt: (B, S, H, W) depth or (B, S, H, W, 3) points; conf (B, S, H, W) >= 1; mask (B, S, H, W) bool.
+    pred, gt: (B, S, H, W) depth or (B, S, H, W, 3) points in metres (compared x heads.geometry_scale);
+    conf (B, S, H, W) >= 1; mask (B, S, H, W) bool.
     mean_valid(conf * |pred - gt|_1) + grad_weight * mean_pairs(conf * |grad pred - grad gt|_1)
     - alpha * mean_valid(log conf). No valid pixel -> an exact 0 in the graph.
     """
@@ -168,6 +179,9 @@ def regression_loss(pred: Tensor, conf: Tensor, gt: Tensor, mask: Tensor, cfg: G
         return _zero(pred, conf)
     if cfg.backbone.scale_normalize:
         pred, gt = _scale_normalize(pred, gt, mask)
+    else:
+        s = cfg.heads.geometry_scale
+        pred, gt = pred * s, gt * s
     err = _abs_err(pred, gt, mask)
     conf_safe = torch.where(mask, conf, torch.ones_like(conf))
     main = (conf_safe * err).sum() / n

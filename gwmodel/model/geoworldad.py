@@ -88,11 +88,21 @@ class GeoWorldAD(nn.Module):
         x = images.permute(0, 1, 4, 2, 3)
         return x.float() / 255.0 if images.dtype == torch.uint8 else x.float()
 
+    def _to_metres(self, x: Tensor) -> Tensor:
+        return x / self.cfg.heads.geometry_scale
+
+    def _poses(self, pose_list: List[Tensor]) -> dict:
+        """Camera head encodings with translations converted from the heads' units to metres."""
+        s = self.cfg.heads.geometry_scale
+        pose_list = [torch.cat([p[..., :3] / s, p[..., 3:]], dim=-1) for p in pose_list]
+        return {"pose_enc_list": pose_list, "pose_enc": pose_list[-1]}
+
     def _geometry_heads(self, layers, psi: int, hw) -> dict:
         toks = [layers[i][:, :, psi:] for i in self.layer_idx]
         depth, depth_conf = self.depth_head(toks, hw)
         points, points_conf = self.point_head(toks, hw)
-        return {"depth": depth[..., 0], "depth_conf": depth_conf, "points": points, "points_conf": points_conf}
+        return {"depth": self._to_metres(depth[..., 0]), "depth_conf": depth_conf,
+                "points": self._to_metres(points), "points_conf": points_conf}
 
     def _future(self, layers, psi: int, hw, ego: Tensor) -> dict:
         """World model on the newest frame; future depth decoded by the depth head with detached weights, so the
@@ -102,7 +112,7 @@ class GeoWorldAD(nn.Module):
         frozen = {n: p.detach() for n, p in self.depth_head.named_parameters()}
         frozen.update(dict(self.depth_head.named_buffers()))
         fd, fc = torch.func.functional_call(self.depth_head, frozen, (fut_tokens, hw))
-        return {"q_fut": q_fut, "future_depth": fd[..., 0], "future_depth_conf": fc}
+        return {"q_fut": q_fut, "future_depth": self._to_metres(fd[..., 0]), "future_depth_conf": fc}
 
     def _plan(self, layers, ego: Tensor, q_fut: Optional[Tensor]) -> dict:
         geo = [layers[i][:, -1] for i in self.layer_idx]
@@ -142,7 +152,7 @@ class GeoWorldAD(nn.Module):
         hw = tuple(x.shape[-2:])
         layers, psi = self.aggregator(x)
         pose_list = self.camera_head(layers)
-        out = {"pose_enc_list": pose_list, "pose_enc": pose_list[-1]}
+        out = self._poses(pose_list)
         out.update(self._geometry_heads(layers, psi, hw))
         if stage == "1":
             return out
@@ -181,7 +191,7 @@ class GeoWorldAD(nn.Module):
         cam_past = None if state.key_frames is None else {"key_frames": state.key_frames, "kv": state.camera_kv}
         pose_list, c_kv = self.camera_head(layers, frame_offset=state.n_frames, past=cam_past, return_kv=True,
                                            window=W)
-        out = {"pose_enc_list": pose_list, "pose_enc": pose_list[-1]}
+        out = self._poses(pose_list)
         out.update(self._geometry_heads(layers, psi, hw))
         if ego_status is not None and (self.world_model is not None or (plan and self.action_model is not None)):
             if ego_status_valid is None:
