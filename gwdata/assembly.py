@@ -19,7 +19,7 @@ from typing import Optional
 import numpy as np
 
 from . import clip as clipfmt
-from . import geometry, imaging, undistorted_region
+from . import depth_quality, geometry, imaging, undistorted_region
 from .errors import BadInput, GwdataError
 
 TRAJ_STEP_S = 0.5      # NAVSIM: 8 poses at 0.5 s
@@ -185,6 +185,8 @@ class StreamAssembler:
         self._cache = {}
         self._pose_valid = {}
         self._undistort = imaging.Undistorter()
+        self._depth_tally = depth_quality.DepthTally(opts.min_depth, opts.max_depth)
+        self._depth_stats = None  # () -> SampleStats of the frame whose depth _depth made last
         self._plan = None
         self._times = np.array([f.timestamp_us for f in frames], dtype=np.int64)
 
@@ -273,6 +275,13 @@ class StreamAssembler:
             valid_share = undistorted_region.share(inside)
             if depth is not None:
                 depth = np.where(inside, depth, 0).astype(np.float32)
+        if depth is not None:  # source depth (nearly) empty after the range cut is a unit/option error, not data
+            src_file = f.depth_path or f.lidar[0].path
+            problem = self._depth_tally.check(depth, self._depth_stats, src_file)
+            if problem:
+                depth = None
+                missing.append(problem)
+                self.note_frame(j, "warning", src_file, problem)
         prod = FrameProduct(jpeg, clipfmt.encode_depth_png(depth) if depth is not None else None, plan.K_out,
                             tuple(plan.out_hw), missing, valid_share)
         self._cache[j] = prod
@@ -302,6 +311,7 @@ class StreamAssembler:
                                f.depth_path)
             if imaging.has_distortion(f.distortion):  # the camera's, not the frame's problem: fails the scene
                 raise GwdataError(f"dense depth of a distorted camera ({self.camera}) is not supported", f.depth_path)
+            self._depth_stats = lambda raw=raw: depth_quality.dense_stats(raw, o.min_depth, o.max_depth)
             raw = np.where(np.isfinite(raw) & (raw > 0) & (raw <= o.max_depth), raw, 0).astype(np.float32)
             return imaging.resample_depth(raw, plan)
         if not f.lidar:
@@ -324,6 +334,8 @@ class StreamAssembler:
                 T_cam_sensor = geometry.invert_se3(f.T_ego_cam) @ ref.T_ego_sensor
             pts_cam.append(geometry.transform_points(T_cam_sensor, pts))
         pts_cam = np.concatenate(pts_cam) if pts_cam else np.zeros((0, 3))
+        self._depth_stats = lambda: depth_quality.point_stats(pts_cam, plan.K_out, plan.out_hw, o.min_depth,
+                                                              o.max_depth)
         return geometry.project_to_depth(pts_cam, plan.K_out, plan.out_hw, o.min_depth, o.max_depth)
 
     # ---------------------------------------------------------------- per-clip geometry
@@ -426,6 +438,9 @@ class StreamAssembler:
                 if clip is not None:
                     self.emitted.add(token)
                     yield clip
+        problem = self._depth_tally.scene_problem()  # every frame's depth empty: the scene, not a frame, is bad
+        if problem:
+            raise BadInput(f"{self.scene}/{self.camera}: {problem}", self._depth_tally.first_file)
 
     def _clip_key(self, c: int) -> str:
         return clipfmt.sanitize_key(f"{self.scene}_{self.camera}_{self.frames[c].token}")

@@ -102,9 +102,16 @@ def _write_rgba(path, rgb):
         raise OSError(f"cannot write {path}")
 
 
-def _write_depth(path, depth):
+def _depth_scale(spec: dict, i: int) -> float:
+    """Fault option: ``depth_scale`` (e.g. 1000.0, depth written in millimetres) on the frames in
+    ``depth_scale_frames`` (default: every frame) of a scene spec."""
+    frames = spec.get("depth_scale_frames")
+    return float(spec.get("depth_scale", 1.0)) if frames is None or i in frames else 1.0
+
+
+def _write_depth(path, depth, scale: float = 1.0):
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    d = np.where(np.isfinite(depth), depth, SKY_DEPTH).astype(np.float32)
+    d = np.where(np.isfinite(depth), depth * scale, SKY_DEPTH).astype(np.float32)
     np.savez_compressed(path, data=d)
 
 
@@ -186,7 +193,8 @@ def write_paralleldomain(root, world, scenes=1, scale=0.25, n_frames=50, rate_hz
         world: a :class:`World`.
         scenes: number of scenes, or a list of dicts overriding per scene any of: name, t0 (world time of frame 0),
             n_frames, rate_hz, cameras, camera_names ({rig name: written name}), timing ('timestamp' = RFC 3339
-            sample timestamps; 'stem' = no timestamps, timing only in the file stems), lidar, split ('0'..'3').
+            sample timestamps; 'stem' = no timestamps, timing only in the file stems), lidar, split ('0'..'3'),
+            and the unit fault depth_scale / depth_scale_frames (:func:`_depth_scale`).
         scale: image scale of the 640x480 PD rig.
         n_frames, rate_hz: PD-4D has 50 frames at 10 Hz, stems 005..495 (first_stem_s = 0.05 s).
         cameras: rig cameras to render (yaw-60, yaw-0, yaw-neg-60); the calibration lists all three + a lidar.
@@ -207,7 +215,7 @@ def write_paralleldomain(root, world, scenes=1, scale=0.25, n_frames=50, rate_hz
             cameras=spec.get("cameras", cameras), names=spec.get("camera_names", {}),
             timing=spec.get("timing", timing), lidar=spec.get("lidar", lidar), first_stem_s=first_stem_s,
             epoch_us=PD4D_EPOCH_US + k * 60_000_000, lidar_cfg=(lidar_channels, lidar_azimuth_steps),
-            extrinsic_style=spec.get("extrinsic_style", extrinsic_style))
+            extrinsic_style=spec.get("extrinsic_style", extrinsic_style), spec=spec)
         splits.setdefault(str(spec.get("split", "0")), []).append(os.path.relpath(info["scene_json"], root))
         out.append(info)
     _write_json(os.path.join(root, "scene_dataset.json"), {
@@ -219,7 +227,7 @@ def write_paralleldomain(root, world, scenes=1, scale=0.25, n_frames=50, rate_hz
 
 
 def _write_pd_scene(scene_dir, name, world, rig, t0, n, rate, cameras, names, timing, lidar, first_stem_s,
-                    epoch_us, lidar_cfg, extrinsic_style):
+                    epoch_us, lidar_cfg, extrinsic_style, spec=None):
     box = T_egoRA_egoBox(world)
     inv_box = geometry.invert_se3(box)
     written = {c: names.get(c, c) for c in rig}
@@ -251,7 +259,7 @@ def _write_pd_scene(scene_dir, name, world, rig, t0, n, rate, cameras, names, ti
             rgb_rel = f"rgb/{wname}/{stems[i]}.png"
             depth_rel = f"depth/{wname}/{stems[i]}.npz"
             _write_rgba(os.path.join(scene_dir, rgb_rel), rgb)
-            _write_depth(os.path.join(scene_dir, depth_rel), depth)
+            _write_depth(os.path.join(scene_dir, depth_rel), depth, _depth_scale(spec or {}, i))
             key = keys[(c, i)]
             datum_keys.append(key)
             image = {"filename": rgb_rel, "height": cam.height, "width": cam.width, "channels": 4,
@@ -318,7 +326,8 @@ def write_realdrivesim(root, world, scenes=1, scale=0.125, n_frames=20, rate_hz=
     Args:
         scenes: count or list of dicts overriding: name, t0, n_frames, rate_hz, poses ('scene_json' = scene JSON
             with datum poses and sample timestamps; 'scene_json_no_pose' = scene JSON without poses; 'none' = no
-            scene JSON), timing ('timestamp' | 'stem', for scene JSON variants).
+            scene JSON), timing ('timestamp' | 'stem', for scene JSON variants), and the unit fault
+            depth_scale / depth_scale_frames (:func:`_depth_scale`).
         scale: of the 2048x1024 CS_FRONT (0.125 -> 256x128, K scaled under the pixel-centre rule).
         batch: optional batch folder above every modality root (e.g. 'normal').
         calibration_layout: 'scene_dir' (calibration/scene_X/<sha1>.json), 'scene_file'
@@ -369,7 +378,7 @@ def write_realdrivesim(root, world, scenes=1, scale=0.125, n_frames=20, rate_hz=
             t = float(t_world[i])
             rgb, depth = world.render(cam, t)
             _write_rgba(os.path.join(rgb_dir, f"{stems[i]}.png"), rgb)
-            _write_depth(os.path.join(depth_dir, f"{stems[i]}.npz"), depth)
+            _write_depth(os.path.join(depth_dir, f"{stems[i]}.npz"), depth, _depth_scale(spec, i))
             seg = np.zeros(depth.shape + (4,), np.uint8)
             seg[..., 3] = 255
             seg[~np.isfinite(depth), 2] = RDS_SKY_CLASS  # BGRA in OpenCV: class id in the R channel
