@@ -19,11 +19,13 @@ import os
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from . import clip as clipfmt
 from .atomic import atomic_open, canonical_json
 from .errors import GwdataError
+from .paths import inside, relative
 from .segment import MAX_SEGMENT_FRAMES, SEGMENT_MEMBER, SegmentBuilder
 from .shards import ShardInfo, ShardSetWriter, file_sha256
 
@@ -332,7 +334,47 @@ def load_manifest(path) -> dict:
         if k not in m:
             raise GwdataError(f"manifest lacks {k!r}", p)
     m["_path"] = str(p.resolve())
+    _check_paths(m, Path(m["_path"]))
     return m
+
+
+def _shard_folders(path: Path, doc: dict, depth: int = 0) -> list:
+    """Folders a manifest's shards may lie in: its own, and for a merged manifest those of the parts it was merged
+    from (recursively: a part may itself be a merged manifest). Each part must be a manifest.json that exists."""
+    folders = [path.parent]
+    for rel in doc.get("merged_from") or []:
+        norm = relative(rel, path, "merged_from entry")
+        part = Path(os.path.normpath(path.parent / norm))
+        if part.name != MANIFEST_NAME or not part.is_file():
+            raise GwdataError(f"merged_from entry {rel!r} is not an existing {MANIFEST_NAME}", path)
+        if depth >= 8:
+            raise GwdataError("merged_from nests more than 8 levels deep", path)
+        try:
+            sub = json.loads(part.read_text())
+        except (OSError, ValueError) as e:
+            raise GwdataError(f"merged part manifest is not valid JSON ({e})", part) from None
+        folders.extend(_shard_folders(part, sub if isinstance(sub, dict) else {}, depth + 1))
+    return folders
+
+
+def _check_paths(m: dict, path: Path) -> None:
+    """Refuse a manifest whose index or shard paths lead out of the folders it may use (GwdataError naming it)."""
+    folder = path.parent
+    if not isinstance(m["shards"], list) or not isinstance(m["index"], dict):
+        raise GwdataError("manifest 'shards' must be a list and 'index' a mapping", path)
+    inside(folder, m["index"].get("path"), path, "index path")
+    within = _shard_folders(path, m) if m.get("merged_from") else None
+    for s in m["shards"]:
+        inside(folder, s.get("path") if isinstance(s, dict) else s, path, "shard path", within=within)
+
+
+def _check_index_shards(manifest: dict, table: pa.Table, where) -> None:
+    """Readers open the index's shard names: only those the manifest lists (checked by load_manifest) may appear."""
+    listed = {s["path"] for s in manifest["shards"]}
+    named = set(pc.unique(table.column("shard")).to_pylist()) if "shard" in table.column_names else set()
+    unknown = sorted(str(x) for x in named - listed)
+    if unknown:
+        raise GwdataError(f"clip index names shard {unknown[0]!r}, which the manifest does not list", where)
 
 
 def index_path(manifest: dict) -> Path:
@@ -350,6 +392,7 @@ def load_index(manifest: dict) -> pa.Table:
     missing = [c for c in INDEX_SCHEMA.names if c not in table.column_names]
     if missing:
         raise GwdataError(f"clip index lacks columns {missing}: not a {clipfmt.SCHEMA_VERSION} index; reconvert", p)
+    _check_index_shards(manifest, table, p)
     return table
 
 
@@ -421,6 +464,7 @@ def merge_manifests(paths, out_folder) -> dict:
                 relmap[s["path"]] = rel
                 shards.append(ShardInfo(rel, s["clips"], s["bytes"], s["sha256"]))
             for table in iter_index(m):
+                _check_index_shards(m, table, index_path(m))
                 for key in table.column("key").to_pylist():
                     if key in seen:
                         raise GwdataError(f"cannot merge: clip key {key!r} appears twice", m["_path"])
