@@ -132,3 +132,30 @@ def test_inspect_shows_a_mix_manifest(tmp_path):
     write_toy_dataset(tmp_path / "b", n_clips=3, source="b")  # a source changed since the mix was written
     r = CliRunner().invoke(cli, ["inspect", str(out)])
     assert r.exit_code == 1 and "../b/manifest.json  (CHANGED since the mix was written" in r.output
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Per-source help of --split and --cameras
+
+
+def _option_help(source, option):
+    from gwdata.commands.convert import convert as convert_group
+    cmd = convert_group.get_command(None, source)
+    return " ".join(next(p for p in cmd.params if p.name == option).help.split())
+
+
+def test_split_and_cameras_help_name_each_sources_default():
+    from gwdata.sources import get_source
+    from gwdata.sources.nuscenes import _parse_cameras as nuscenes_cameras
+    from gwdata.sources.openscene import parse_cameras as openscene_cameras
+    picked = {"openscene": openscene_cameras(None)[0], "nuscenes": nuscenes_cameras(None)[0],
+              "paralleldomain": "yaw-0", "realdrivesim": "CS_FRONT"}
+    for source, camera in picked.items():
+        assert get_source(source).info.default_camera == camera
+        cams, split = _option_help(source, "cameras"), _option_help(source, "split")
+        assert "default" in cams and camera in cams.split("default", 1)[1], (source, cams)
+        assert "(default: " in split and "source-specific" not in split, (source, split)
+    assert "the only split there" in _option_help("openscene", "split")
+    assert "every scene of the --version" in _option_help("nuscenes", "split")
+    assert "default: all" in _option_help("paralleldomain", "split")
+    assert "every batch" in _option_help("realdrivesim", "split")

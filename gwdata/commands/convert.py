@@ -25,7 +25,8 @@ COMMON_CONVERT_OPTIONS = [
     click.Option(["--root"], required=True, type=click.Path(exists=True, file_okay=False),
                  help="Raw dataset root."),
     click.Option(["--out"], required=True, type=click.Path(file_okay=False), help="Output dataset folder."),
-    click.Option(["--split"], default=None, help="Split / version to convert (source-specific default)."),
+    # --split and --cameras: one per source (see _per_source_options), so each help names that source's default
+    click.Option(["--split"], default=None, help="Split to convert."),
     click.Option(["--cameras"], default=None, help="Camera name, comma-separated list, or 'all'."),
     click.Option(["--obs-frames"], default=4, show_default=True, type=click.IntRange(1), help="Observed frames."),
     click.Option(["--future-frames"], default=4, show_default=True, type=click.IntRange(0),
@@ -92,6 +93,15 @@ def _run_convert(source_name, **kw):
         sys.exit(1)
 
 
+def _per_source_options(cls) -> list:
+    """The common options, with --split and --cameras carrying the source's own help (and default)."""
+    cameras = cls.cameras_help or (f"Camera name, comma-separated list, or 'all' "
+                                   f"(default: {cls.info.default_camera}).")
+    own = {"split": click.Option(["--split"], default=None, help=cls.split_help),
+           "cameras": click.Option(["--cameras"], default=None, help=cameras)}
+    return [own.get(o.name, o) for o in COMMON_CONVERT_OPTIONS]
+
+
 class _ConvertGroup(click.Group):
     """`gwdata convert SOURCE`: one subcommand per registered source, built from the registry."""
 
@@ -106,7 +116,7 @@ class _ConvertGroup(click.Group):
         except GwdataError:
             return None
         cmd = click.Command(name, callback=functools.partial(_run_convert, name),
-                            params=list(COMMON_CONVERT_OPTIONS) + list(cls.cli_options),
+                            params=_per_source_options(cls) + list(cls.cli_options),
                             help=f"Convert {cls.info.description or name} into gwdata clips.")
         return cmd
 

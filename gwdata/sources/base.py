@@ -108,6 +108,9 @@ class Source:
     info: ClassVar[SourceInfo]
     #: extra click options of `gwdata convert NAME` (list of click.Option), added to the common ones.
     cli_options: ClassVar[list] = []
+    #: help of this source's --split and --cameras: what the values are and, above all, the default.
+    split_help: ClassVar[str] = "Split to convert (default: every scene)."
+    cameras_help: ClassVar[str] = ""  # empty: "Camera name, comma-separated list, or 'all' (default: <default_camera>)."
 
     def __init__(self, root, options: dict):
         self.root = root

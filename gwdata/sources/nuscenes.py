@@ -467,6 +467,10 @@ def _parse_cameras(spec) -> tuple:
 class NuScenesSource(Source):
     info = SourceInfo(name="nuscenes", version="1", ego_origin="rear_axle_ground", depth_kind="lidar",
                       default_camera="CAM_FRONT", cameras=CAMERAS, description="nuScenes v1.0 (nuscenes-devkit)")
+    split_help = ("Official split to keep, within --version: mini_train, mini_val, train, val, train_detect, "
+                  "train_track or test (default: every scene of the --version).")
+    cameras_help = ("Camera name (CAM_FRONT, CAM_FRONT_LEFT/RIGHT, CAM_BACK, CAM_BACK_LEFT/RIGHT), "
+                    "comma-separated list, or 'all' (default: CAM_FRONT).")
     cli_options = [
         click.Option(["--version", "version"], default=None,
                      help="Table folder under --root: v1.0-mini, v1.0-trainval or v1.0-test "

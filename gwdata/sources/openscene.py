@@ -370,6 +370,10 @@ class OpenSceneSource(Source):
         name="openscene", version="1", ego_origin="rear_axle", depth_kind="lidar", default_camera="CAM_F0",
         cameras=CAMERAS, heading="pyquaternion",
         description="OpenScene v1.1 / NAVSIM logs (meta_datas or navsim_logs + sensor_blobs)")
+    split_help = ("Split folder under ROOT/navsim_logs/ or ROOT/meta_datas/, e.g. mini, trainval, test "
+                  "(default: the only split there; with several, the error lists them).")
+    cameras_help = ("Camera name (CAM_F0, CAM_L0..2, CAM_R0..2, CAM_B0), comma-separated list, or 'all' "
+                    "(default: CAM_F0).")
     cli_options = [
         click.Option(["--scene-filter"], default=None, type=click.Path(exists=True, dir_okay=False),
                      help="NAVSIM scene-filter YAML (tokens, log_names) or a text file of scene tokens: emit "

@@ -49,6 +49,11 @@ class ParallelDomainSource(dgp.DGPSource):
         default_camera=DEFAULT_CAMERA, cameras=PD4D_CAMERAS,
         description="ParallelDomain / TRI DGP scene datasets (e.g. ParallelDomain-4D)")
 
+    split_help = ("Split of scene_dataset.json to convert: train, val, test, train_overfit or 'all' "
+                  "(default: all; a root without scene_dataset.json has no splits: leave --split out).")
+    cameras_help = ("Camera name (e.g. yaw-0, yaw-60, camera0), comma-separated list, or 'all' (default: yaw-0, "
+                    "else the camera whose optical axis is closest to the ego's forward axis).")
+
     # ------------------------------------------------------------------------------------------ parent side
 
     def _discover(self):

@@ -110,6 +110,9 @@ class RealDriveSimSource(dgp.DGPSource):
         default_camera=CAMERA, cameras=(CAMERA,),
         description="RealDriveSim (Parallel Domain, front camera CS_FRONT, dense depth)")
 
+    split_help = "Batch folder to convert, e.g. normal or adverse_1 (default: every batch and batch-less scene)."
+    cameras_help = "RealDriveSim has one camera, CS_FRONT ('all' means the same; default: CS_FRONT)."
+
     def _discover(self):
         cams = self.options.get("cameras")
         if cams not in (None, "", "all") and [c.strip() for c in str(cams).split(",")] != [CAMERA]:
