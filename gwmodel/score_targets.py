@@ -10,8 +10,8 @@ bound and C comfort. A clip carries no map and no simulator, so this module scor
 against the clip's agent boxes (docs/training.md, "Score targets", lists every difference from NAVSIM):
 
 - **states**: the current ego pose (origin) plus the T = 8 proposal poses at 0.5 s, i.e. the 9 times at which
-  ``agents["boxes"]`` are given; velocities and accelerations come from a C2 cubic spline through those poses
-  (start slope = the ego-status velocity when known), sampled at NAVSIM's 10 Hz for comfort.
+  ``agents["boxes"]`` are given; velocities and accelerations come from a C2 not-a-knot cubic spline through
+  those poses, sampled at NAVSIM's 10 Hz for comfort.
 - **footprint**: nuPlan's Chrysler Pacifica box (5.176 m x 2.297 m), placed from ``meta["ego_origin"]``: its
   centre is 1.461 m ahead of a rear-axle origin and at a box-centre origin.
 - **NC**: an oriented-box overlap with an agent counts as at fault unless the ego is stopped, or the agent is
@@ -116,15 +116,16 @@ def relative_angle(origin_xy, heading, target_xy) -> np.ndarray:
 def _spline_system(n: int, h: float, clamped: bool) -> np.ndarray:
     """Inverse of the (n+1)x(n+1) moment system of a cubic spline on n uniform segments of length h.
 
-    Rows: start = clamped slope (2 M0 + M1 = 6/h ((y1 - y0)/h - v0)) or natural (M0 = 0); interior
+    Rows: start = clamped slope (2 M0 + M1 = 6/h ((y1 - y0)/h - v0)) or not-a-knot; interior
     M_{i-1} + 4 M_i + M_{i+1} = 6/h^2 (y_{i-1} - 2 y_i + y_{i+1}); end = not-a-knot (the third derivative is
-    continuous at the last interior knot), which leaves the end free of an invented boundary value.
+    continuous at the last interior knot). Not-a-knot ends invent no boundary value (a natural end would force
+    zero acceleration there) and reproduce any cubic exactly.
     """
     A = np.zeros((n + 1, n + 1))
     if clamped:
         A[0, :2] = (2.0, 1.0)
     else:
-        A[0, 0] = 1.0
+        A[0, :3] = (1.0, -2.0, 1.0)
     for i in range(1, n):
         A[i, i - 1:i + 2] = (1.0, 4.0, 1.0)
     A[n, n - 2:n + 1] = (1.0, -2.0, 1.0)
@@ -137,7 +138,7 @@ def spline_derivatives(y, h: float, v0=None, samples_per_step: int = 5) -> np.nd
     Args:
         y: (..., n+1) knot values at t = 0, h, ..., n h (float64).
         h: knot spacing in seconds.
-        v0: (...) start slope, NaN/None = natural start.
+        v0: (...) start slope, NaN/None = not-a-knot start.
         samples_per_step: dense samples per knot interval (5 at h = 0.5 s gives NAVSIM's 10 Hz).
     Returns:
         (4, ..., n*samples_per_step + 1): y, y', y'', y''' at t = k h / samples_per_step. The third derivative
@@ -173,8 +174,9 @@ def kinematics(poses, v0=None, yaw_rate0=None, h: float = STEP_S) -> dict:
 
     Args:
         poses: (..., n+1, 3) (x, y, heading) at t = 0, h, ..., n h; pose 0 is the current pose.
-        v0: (..., 2) current velocity (vx, vy) in the same frame, NaN = unknown (natural start).
-        yaw_rate0: (...) current yaw rate, NaN = unknown.
+        v0: (..., 2) optional current velocity (vx, vy) in the same frame to clamp the start slope to; NaN or
+            None = a not-a-knot start (from the poses alone).
+        yaw_rate0: (...) optional current yaw rate, likewise.
     Returns dict of (..., 5n+1) arrays at 10 Hz (for h = 0.5 s): ``speed`` (m/s), ``lon_accel``, ``lat_accel``
     (m/s^2 along and across the pose heading), ``mag_jerk`` (d|a|/dt), ``lon_jerk`` (m/s^3), ``yaw_rate``
     (rad/s), ``yaw_accel`` (rad/s^2), and ``knot`` = the dense index of each pose.
@@ -350,15 +352,11 @@ def clip_inputs(batch: dict) -> dict:
     else:
         boxes, valid = np.zeros((B, traj.shape[1] + 1, 0, 7)), np.zeros((B, traj.shape[1] + 1, 0), bool)
     valid = valid & np.isfinite(boxes).all(-1)
-    es = _np(batch["ego_status"]).astype(np.float64) if "ego_status" in batch else np.full((B, 10), np.nan)
-    if "ego_status_valid" in batch:
-        es = np.where(_np(batch["ego_status_valid"]).astype(bool), es, np.nan)
     origin = []
     for b in range(B):
         name = meta[b].get("ego_origin", "rear_axle") if b < len(meta) else "rear_axle"
         origin.append(ORIGIN_TO_CENTRE.get(name, REAR_AXLE_TO_CENTRE))
-    return {"trajectory": traj, "boxes": boxes, "valid": valid, "v0": es[:, 0:2], "yaw_rate0": es[:, 5],
-            "origin_to_centre": np.asarray(origin, np.float64)}
+    return {"trajectory": traj, "boxes": boxes, "valid": valid, "origin_to_centre": np.asarray(origin, np.float64)}
 
 
 def with_current_pose(trajectories) -> np.ndarray:
@@ -381,7 +379,10 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
         raise ValueError(f"proposals have {T} poses but the agent boxes cover {boxes.shape[1]} times "
                          f"(the current one + {boxes.shape[1] - 1})")
     poses = with_current_pose(prop)
-    kin = kinematics(poses, inputs["v0"][:, None], inputs["yaw_rate0"][:, None])
+    # From the poses alone: clamping the start to the clip's ego status flagged logged expert drives as
+    # uncomfortable, because status and waypoint timing disagree by a few per cent (nuScenes keyframes are only
+    # about 0.5 s apart), which a 0.5 s spline turns into a jerk spike.
+    kin = kinematics(poses)
     speeds = kin["speed"][..., kin["knot"]]  # (B, R, T+1)
     o2c = inputs["origin_to_centre"]
     nc, _ = no_at_fault_collision(poses, speeds, boxes, valid, o2c)
@@ -411,8 +412,7 @@ def score_targets(proposals, batch: dict) -> dict:
         proposals: (B, R, T, 3) (x, y, heading) in the current ego frame at 0.5 s steps (T = 8), torch or
             numpy; gradients are not kept (targets).
         batch: a collated batch (``gwdata.mix.collate``): ``trajectory`` (B, 8, 3) the expert, ``agents``
-            {``boxes`` (B, 9, N, 7), ``valid`` (B, 9, N)}, ``ego_status`` (B, 10) and ``ego_status_valid``,
-            ``meta[b]["ego_origin"]``.
+            {``boxes`` (B, 9, N, 7), ``valid`` (B, 9, N)} and ``meta[b]["ego_origin"]``.
     Returns:
         dict of (B, R) ``score`` = NC * DAC * (5 EP + 5 TTC + 2 C) / 12 and the sub-scores ``nc``, ``dac``,
         ``ep``, ``ttc``, ``comfort``, in [0, 1]; torch float32 on the proposals' device when the proposals

@@ -56,7 +56,8 @@ def chain_relative(rel) -> np.ndarray:
 
 def decode_relative(pose_enc, image_hw) -> np.ndarray:
     """VGGT 9-D encodings (F, 9) of relative motions -> (F, 4, 4) ``T_cam_t<-cam_{t-1}``."""
-    T, _ = geometry.pose_encoding_to_extrinsic(np.asarray(pose_enc, np.float64), image_hw)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a predicted FoV of 0 only breaks K, unused here
+        T, _ = geometry.pose_encoding_to_extrinsic(np.asarray(pose_enc, np.float64), image_hw)
     return T
 
 
