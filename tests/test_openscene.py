@@ -403,16 +403,20 @@ tokens:
 """
 
 
-def test_flat_yaml_reader_agrees_with_pyyaml():
-    text = NAVSIM_FILTER.format(a="log_a", b="log_b", t1="0123456789abcdef", t2="fedcba9876543210")
-    flat = osrc.parse_flat_yaml(text)
-    assert flat["log_names"] == ["log_a", "log_b"] and flat["tokens"] == ["0123456789abcdef", "fedcba9876543210"]
-    assert flat["frame_interval"] is None and flat["_convert_"] == "all"
-    yaml = pytest.importorskip("yaml")
-    ref = yaml.safe_load(text)
-    assert ref["log_names"] == flat["log_names"] and ref["tokens"] == flat["tokens"]
-    with pytest.raises(ValueError):
-        osrc.parse_flat_yaml("tokens: [a, b]\n")
+def test_scene_filter_yaml_keeps_tokens_as_written(tmp_path):
+    """NAVSIM filters are read with PyYAML; hex tokens made of digits stay strings (0123... is no octal int)."""
+    p = tmp_path / "f.yaml"
+    p.write_text(NAVSIM_FILTER.format(a="log_a", b="1_000", t1="0123456701234567", t2="1234567890123456"))
+    f = osrc.load_scene_filter(p)
+    assert f.log_names == ("log_a", "1_000") and f.tokens == {"0123456701234567", "1234567890123456"}
+    assert f.ignored_keys == ("num_history_frames", "has_route")
+    p.write_text("log_names: [log_a, log_b]\ntokens: null\n")  # flow lists and nulls are plain YAML
+    f = osrc.load_scene_filter(p)
+    assert f.log_names == ("log_a", "log_b") and f.tokens is None
+    p.write_text("tokens: [a, b\n")
+    with pytest.raises(BadInput, match="not valid YAML") as e:
+        osrc.load_scene_filter(p)
+    assert len(str(e.value).splitlines()) == 1 and str(e.value).startswith(str(p))
 
 
 def test_scene_filter_yaml_via_cli(raw, tmp_path):

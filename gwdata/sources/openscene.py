@@ -42,6 +42,7 @@ from typing import Optional
 
 import click
 import numpy as np
+import yaml
 
 from .. import geometry
 from ..errors import BadInput, GwdataError
@@ -82,16 +83,6 @@ _FILTER_CACHE: dict = {}  # parsed in the parent by list_scenes; forked workers 
 _NAVSIM_KEYS_IGNORED = ("num_history_frames", "num_future_frames", "frame_interval", "has_route", "max_scenes")
 
 
-def _scalar(text: str):
-    """A YAML plain/quoted scalar as str, or None for null/~/empty."""
-    t = text.strip()
-    if len(t) >= 2 and t[0] == t[-1] and t[0] in "'\"":
-        return t[1:-1]
-    if t in ("", "null", "Null", "NULL", "~"):
-        return None
-    return t
-
-
 def _strip_comment(line: str) -> str:
     """Drop a ``# comment`` that is outside quotes (YAML: '#' preceded by whitespace or at line start)."""
     quote = None
@@ -106,53 +97,26 @@ def _strip_comment(line: str) -> str:
     return line
 
 
-def parse_flat_yaml(text: str, path="<yaml>") -> dict:
-    """Minimal reader of the flat YAML NAVSIM scene filters use: ``key: scalar`` and ``key:`` + ``- item`` lists.
+class _FilterLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, but numbers stay the text they were written as.
 
-    Anything else (nesting, flow lists, multi-line scalars) raises ValueError, so the caller can fall back to a
-    full YAML parser.
+    Scene tokens and log names are identifiers: a token of digits only with a leading 0 (``0123456701234567``)
+    would otherwise become an octal int, and ``1_000`` an int with the underscores gone.
     """
-    out, current = {}, None
-    for raw in text.splitlines():
-        line = _strip_comment(raw).rstrip()
-        if not line.strip() or line.strip() == "---":
-            continue
-        stripped = line.lstrip()
-        if stripped.startswith("- ") or stripped == "-":
-            if current is None:
-                raise ValueError(f"{path}: list item outside a key: {raw.strip()[:60]!r}")
-            if out[current] is None:
-                out[current] = []
-            out[current].append(_scalar(stripped[1:]))
-            continue
-        if line[0] in " \t" or ":" not in line:
-            raise ValueError(f"{path}: unsupported YAML line {raw.strip()[:60]!r}")
-        key, _, value = line.partition(":")
-        key = key.strip()
-        value = value.strip()
-        if value.startswith(("[", "{", "|", ">", "&", "*", "!")):
-            raise ValueError(f"{path}: unsupported YAML value for {key!r}")
-        out[key] = _scalar(value)
-        current = key if out[key] is None else None
-    return out
+
+
+for _tag in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float"):
+    _FilterLoader.add_constructor(_tag, lambda loader, node: loader.construct_scalar(node))
 
 
 def _parse_yaml(text: str, path) -> dict:
     try:
-        return parse_flat_yaml(text, path)
-    except ValueError as flat_error:
-        try:
-            import yaml  # optional: only for filters the flat reader does not cover
-        except ImportError:
-            raise BadInput(f"scene filter is not the flat YAML this reader handles ({flat_error}); "
-                           "install PyYAML to read it", path) from None
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise BadInput(f"scene filter is not valid YAML ({str(e).splitlines()[0]})", path) from None
-        if not isinstance(data, dict):
-            raise BadInput("scene filter YAML is not a mapping", path) from None
-        return data
+        data = yaml.load(text, Loader=_FilterLoader)  # noqa: S506 (a SafeLoader subclass)
+    except yaml.YAMLError as e:
+        raise BadInput(f"scene filter is not valid YAML ({' '.join(str(e).split())})", path) from None
+    if not isinstance(data, dict):
+        raise BadInput("scene filter YAML is not a mapping", path)
+    return data
 
 
 def _looks_like_yaml(path: str, text: str) -> bool:
