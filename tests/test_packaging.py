@@ -98,3 +98,10 @@ def test_wheel_has_no_top_level_cli_module(tmp_path):
     zf = zipfile.ZipFile(wheel)
     assert set(zf.read(f"{dist_info}/top_level.txt").decode().split()) == {"gwdata", "gwmodel"}
     assert "gwdata = gwdata.commands:main" in zf.read(f"{dist_info}/entry_points.txt").decode()
+
+
+def test_readme_outputs_are_ignored_by_git():
+    """The README's first command writes raw/ and out/ into the checkout; training writes runs/."""
+    entries = {line.strip() for line in (REPO / ".gitignore").read_text().splitlines()}
+    for folder in ("raw", "out", "runs", "demo_out", "bench_out"):
+        assert f"/{folder}/" in entries or f"{folder}/" in entries, folder
