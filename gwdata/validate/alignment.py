@@ -1,0 +1,339 @@
+"""Level 4, image-depth alignment: depth discontinuities must sit on image edges.
+
+Per frame, depth-edge points are found (the near side of a depth step of at least ``align_depth_step``; dense
+depth: between adjacent pixels, also against unknown depth such as sky; sparse LiDAR: between consecutive
+returns along a scan line, the next return to the right within 2 % of the width in the same row or one row
+away). Each is placed midway between the two depths,
+where the true boundary lies on average. The image's gradient magnitude (3x3 Sobel of the grey image) is normalised to mean 1, so an edge point that lands at random scores 1.
+
+The score of a candidate alignment (shift sx, sy in pixels and zoom z about the principal point,
+p' = c + (1 + z)(p - c) + s) is the mean normalised gradient under the moved edge points. Score grids are
+accumulated per scene and camera over all its frames (a 32-beam sweep leaves a few dozen edge points per frame;
+a 25 ms time offset moves them by 1-2 px, mostly radially, i.e. a zoom) into 16 blocks keyed by frame token,
+so the block bootstrap gives a 95 % confidence interval of the estimated shift and zoom. A correct clip peaks at
+zero; the reported shift/zoom is the correction that best moves the depth onto the image.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+BLOCKS = 16
+BOOTSTRAP = 200
+MAX_EDGE_POINTS = 2000
+
+
+def grid(th):
+    """(x shifts (S,), y shifts (Sy,), zooms (Z,)) searched: integer pixel shifts (y only where the kind's
+    edges can see it, else just 0), zooms from the thresholds."""
+    s = np.arange(-th.align_shift_grid_px, th.align_shift_grid_px + 1, dtype=np.float64)
+    z0, z1, dz = th.align_zoom_grid
+    z = np.round(np.arange(z0, z1 + dz / 2, dz), 6)
+    return s, (s if th.align_estimate_y else np.zeros(1)), z
+
+
+def gradient_map(image) -> np.ndarray:
+    """Normalised gradient magnitude (H, W) float32 of an RGB uint8 image: mean 1 (all zeros for a flat image)."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    g = cv2.magnitude(gx, gy)  # no extra blur: a wider basin flattens the peak and biases sub-pixel estimates
+    m = float(g.mean())
+    return g / m if m > 1e-6 else np.zeros_like(g)
+
+
+def depth_edges(depth, kind: str, th) -> tuple:
+    """Depth-edge points (x (N,), y (N,)) float64 in pixels of a depth map (H, W), 0 = unknown, and the depth of
+    their near side z (N,)."""
+    H, W = depth.shape
+    step = 1 + th.align_depth_step
+    xs, ys, zs = [], [], []
+    if kind == "dense":
+        for axis in (1, 0):
+            a = depth[:, :-1] if axis == 1 else depth[:-1, :]
+            b = depth[:, 1:] if axis == 1 else depth[1:, :]
+            fa = np.where(a > 0, a, np.inf)
+            fb = np.where(b > 0, b, np.inf)
+            edge = (np.minimum(fa, fb) < np.inf) & (np.maximum(fa, fb) >= step * np.minimum(fa, fb))
+            v, u = np.nonzero(edge)
+            xs.append(u + 0.5 if axis == 1 else u.astype(np.float64))
+            ys.append(v.astype(np.float64) if axis == 1 else v + 0.5)
+            zs.append(np.minimum(fa, fb)[v, u].astype(np.float64))
+    else:
+        # pair each return with its next return to the right on the same scan line: the first valid pixel
+        # within ``gap`` columns, in the same row or one row up or down (scan lines cross rows slowly)
+        gap = max(3, int(np.ceil(0.02 * W)))
+        valid = depth > 0
+        pad = np.zeros((H + 2, W + gap), np.float32)
+        pad[1:-1, :W] = depth
+        found = np.zeros((H, W), bool)
+        zq = np.zeros((H, W), np.float32)
+        dxq = np.zeros((H, W), np.float32)
+        dyq = np.zeros((H, W), np.float32)
+        for dx in range(1, gap + 1):
+            for dy in (0, -1, 1):
+                nb = pad[1 + dy:1 + dy + H, dx:dx + W]
+                new = valid & ~found & (nb > 0)
+                zq[new], dxq[new], dyq[new] = nb[new], dx, dy
+                found |= new
+        v, u = np.nonzero(found)
+        za, zb = depth[v, u], zq[v, u]
+        edge = np.maximum(za, zb) >= step * np.minimum(za, zb)
+        xs.append(u[edge] + 0.5 * dxq[v, u][edge].astype(np.float64))
+        ys.append(v[edge] + 0.5 * dyq[v, u][edge].astype(np.float64))
+        zs.append(np.minimum(za, zb)[edge].astype(np.float64))
+    x, y, z = np.concatenate(xs), np.concatenate(ys), np.concatenate(zs)
+    if x.size > MAX_EDGE_POINTS:  # deterministic thinning of dense edge sets
+        keep = np.linspace(0, x.size - 1, MAX_EDGE_POINTS).astype(np.int64)
+        x, y, z = x[keep], y[keep], z[keep]
+    return x, y, z
+
+
+def time_grid(th) -> np.ndarray:
+    """Searched time offsets (D,) in seconds between a frame's depth and its image."""
+    t0, t1, dt = th.align_time_grid
+    return np.round(np.arange(t0, t1 + dt / 2, dt), 6)
+
+
+def _fractional(M, a: float):
+    """(R, t) of the rigid motion M (4, 4) scaled to the fraction ``a`` (rotation angle and translation x a)."""
+    R = M[:3, :3]
+    ang = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    if ang < 1e-12:
+        return np.eye(3), a * M[:3, 3]
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(ang))
+    rv = axis * ang * a
+    Ra, _ = cv2.Rodrigues(rv)
+    return Ra, a * M[:3, 3]
+
+
+def _sample(G, mx, my, n):
+    vals = cv2.remap(G, np.ascontiguousarray(mx, dtype=np.float32).reshape(-1, n),
+                     np.ascontiguousarray(my, dtype=np.float32).reshape(-1, n), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    return vals.reshape(mx.shape).sum(-1).astype(np.float64)
+
+
+def frame_scores(image, depth, K, kind: str, th, motion=None) -> tuple:
+    """Scores of one frame: (summed scores over the shift/zoom grid (S, Sy, Z), summed scores over the time-offset
+    grid (D,) or zeros, number of edge points).
+
+    ``motion`` = (M (4, 4), dt): the camera's motion T_later<-earlier over dt seconds around this frame (from
+    rel_pose), which turns a time offset d between depth and image into a rigid correction of the depth points:
+    depth taken at t + d is moved into the camera at t by inv(M^(d / dt)).
+    """
+    shifts, yshifts, zooms = grid(th)
+    times = time_grid(th)
+    H, W = depth.shape
+    x, y, z = depth_edges(depth, kind, th)
+    margin = shifts.max() + np.abs(zooms).max() * max(W, H) / 2 + 1
+    keep = (x >= margin) & (x <= W - 1 - margin) & (y >= margin) & (y <= H - 1 - margin)
+    x, y, z = x[keep], y[keep], z[keep]
+    S, Sy, Z = len(shifts), len(yshifts), len(zooms)
+    n = x.size
+    if n == 0:
+        return np.zeros((S, Sy, Z)), np.zeros(len(times)), 0
+    G = gradient_map(image)
+    K = np.asarray(K, dtype=np.float64)
+    cx, cy = K[0, 2], K[1, 2]
+    zx = cx + (1 + zooms[:, None]) * (x[None] - cx)        # (Z, N)
+    zy = cy + (1 + zooms[:, None]) * (y[None] - cy)
+    mx = zx[None, None] + shifts[:, None, None, None]     # (S, 1, Z, N)
+    my = zy[None, None] + yshifts[None, :, None, None]    # (1, Sy, Z, N)
+    mx, my = np.broadcast_arrays(mx, my)
+    grid_scores = _sample(G, mx, my, n)
+    time_scores = np.zeros(len(times))
+    if motion is not None and np.isfinite(motion[0]).all() and motion[1] > 0:
+        M, dt = motion
+        P = np.stack([(x - cx) / K[0, 0] * z, (y - cy) / K[1, 1] * z, z], 1)
+        tx, ty = np.empty((len(times), n)), np.empty((len(times), n))
+        for k, d in enumerate(times):
+            Ra, ta = _fractional(M, d / dt)
+            Q = (P - ta) @ Ra  # R^T (P - t): into the camera at t
+            zq = np.maximum(Q[:, 2], 1e-3)
+            tx[k] = K[0, 0] * Q[:, 0] / zq + cx
+            ty[k] = K[1, 1] * Q[:, 1] / zq + cy
+        time_scores = _sample(G, tx, ty, n)
+    return grid_scores, time_scores, n
+
+
+@dataclass
+class AlignmentAccumulator:
+    """Score grids of one scene and camera, summed into bootstrap blocks; mergeable across workers."""
+    sums: np.ndarray
+    tsums: np.ndarray
+    counts: np.ndarray = None
+    tcounts: np.ndarray = None
+    frames: int = 0
+
+    def __post_init__(self):
+        if self.counts is None:
+            self.counts = np.zeros(BLOCKS, np.int64)
+        if self.tcounts is None:
+            self.tcounts = np.zeros(BLOCKS, np.int64)
+
+    @classmethod
+    def empty(cls, th):
+        s, sy, z = grid(th)
+        return cls(np.zeros((BLOCKS, len(s), len(sy), len(z))), np.zeros((BLOCKS, len(time_grid(th)))))
+
+    def add(self, token: str, scores, tscores, n: int, timed: bool):
+        b = zlib.crc32(str(token).encode()) % BLOCKS
+        self.sums[b] += scores
+        self.counts[b] += n
+        if timed:
+            self.tsums[b] += tscores
+            self.tcounts[b] += n
+        self.frames += 1
+
+    def merge(self, other: "AlignmentAccumulator"):
+        self.sums += other.sums
+        self.tsums += other.tsums
+        self.counts += other.counts
+        self.tcounts += other.tcounts
+        self.frames += other.frames
+
+    @property
+    def points(self) -> int:
+        return int(self.counts.sum())
+
+    def curve(self, weights=None) -> np.ndarray:
+        w = np.ones(BLOCKS) if weights is None else weights
+        n = float((self.counts * w).sum())
+        return np.tensordot(w, self.sums, axes=1) / max(n, 1.0)
+
+    def time_curve(self, weights=None) -> np.ndarray:
+        w = np.ones(BLOCKS) if weights is None else weights
+        n = float((self.tcounts * w).sum())
+        return np.tensordot(w, self.tsums, axes=1) / max(n, 1.0)
+
+
+def _peak(curve, axes):
+    """Sub-grid argmax (sx, sy, zoom) of a score grid, parabolic along each axis; and whether it is interior
+    (an axis searched at a single value is interior by definition)."""
+    i = np.unravel_index(int(np.argmax(curve)), curve.shape)
+    out, interior = [], True
+    for ax in range(3):
+        k = i[ax]
+        vals = axes[ax]
+        if len(vals) == 1:
+            out.append(float(vals[0]))
+        elif 0 < k < len(vals) - 1:
+            idx = list(i)
+            idx[ax] = k - 1
+            a = curve[tuple(idx)]
+            idx[ax] = k + 1
+            b = curve[tuple(idx)]
+            c = curve[i]
+            den = a - 2 * c + b
+            off = 0.5 * (a - b) / den if den < 0 else 0.0
+            out.append(vals[k] + float(np.clip(off, -0.5, 0.5)) * (vals[1] - vals[0]))
+        else:
+            interior = False
+            out.append(float(vals[k]))
+    return out, interior
+
+
+@dataclass
+class AlignmentEstimate:
+    shift: tuple            # (sx, sy) px
+    zoom: float
+    shift_ci: tuple         # ((lo, hi) x, (lo, hi) y)
+    zoom_ci: tuple
+    contrast: float         # score at the best alignment (1 = random)
+    score_at_zero: float
+    interior: bool
+    points: int
+    frames: int
+    blocks: int
+    time_offset: float = 0.0   # s: depth taken this long after its image (through the clip's own motion)
+    time_ci: tuple = (-np.inf, np.inf)
+    time_interior: bool = True
+    time_points: int = 0
+    curve_shift_x: list = field(default_factory=list)   # score vs sx at sy = 0, zoom = 0
+    curve_zoom: list = field(default_factory=list)      # score vs zoom at sx = sy = 0
+    curve_time: list = field(default_factory=list)      # score vs time offset
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def estimate(acc: AlignmentAccumulator, th, seed: int = 0) -> AlignmentEstimate:
+    axes = grid(th)
+    shifts, yshifts, zooms = axes
+    curve = acc.curve()
+    (sx, sy, z), interior = _peak(curve, axes)
+    i0 = (len(shifts) // 2, len(yshifts) // 2, int(np.argmin(np.abs(zooms))))
+    times = time_grid(th)
+    taxes = (times, np.zeros(1), np.zeros(1))
+    tcurve = acc.time_curve()
+    (toff, _, _), tin = _peak(tcurve[:, None, None], taxes)
+    nonempty = np.flatnonzero(acc.counts > 0)
+    rng = np.random.default_rng(seed)
+    draws, tdraws = [], []
+    if nonempty.size >= 4:
+        for _ in range(BOOTSTRAP):
+            w = np.zeros(BLOCKS)
+            np.add.at(w, rng.choice(nonempty, nonempty.size), 1.0)
+            draws.append(_peak(acc.curve(w), axes)[0])
+            tdraws.append(_peak(acc.time_curve(w)[:, None, None], taxes)[0][0])
+    if draws:
+        d = np.array(draws)
+        lo, hi = np.percentile(d, 2.5, axis=0), np.percentile(d, 97.5, axis=0)
+        ci = [(float(lo[k]), float(hi[k])) for k in range(3)]
+        if not th.align_estimate_y:
+            ci[1] = (0.0, 0.0)
+        tci = (float(np.percentile(tdraws, 2.5)), float(np.percentile(tdraws, 97.5)))
+    else:
+        ci = [(-np.inf, np.inf)] * 3
+        tci = (-np.inf, np.inf)
+    return AlignmentEstimate(
+        shift=(float(sx), float(sy)), zoom=float(z), shift_ci=(ci[0], ci[1]), zoom_ci=ci[2],
+        contrast=float(curve.max()), score_at_zero=float(curve[i0]), interior=bool(interior), points=acc.points,
+        frames=acc.frames, blocks=int(nonempty.size), time_offset=float(toff), time_ci=tci,
+        time_interior=bool(tin), time_points=int(acc.tcounts.sum()), curve_shift_x=curve[:, i0[1], i0[2]].tolist(),
+        curve_zoom=curve[i0[0], i0[1], :].tolist(), curve_time=tcurve.tolist())
+
+
+def verdict(est: AlignmentEstimate, th):
+    """(status, reason) of one scene/camera estimate."""
+    from .findings import FAIL, PASS, WARN
+    where = (f"time offset {1000 * est.time_offset:+.1f} ms [95% CI {1000 * est.time_ci[0]:+.1f}, "
+             f"{1000 * est.time_ci[1]:+.1f}], shift ({est.shift[0]:+.2f}, {est.shift[1]:+.2f}) px, zoom "
+             f"{est.zoom:+.2%} [95% CI {est.zoom_ci[0]:+.2%}, {est.zoom_ci[1]:+.2%}], edge score {est.contrast:.2f} "
+             f"over {est.points} edge points in {est.frames} frames")
+    if est.points < th.align_min_edge_points:
+        return WARN, f"too few depth-edge points for a verdict ({where})"
+    if est.contrast < th.align_min_contrast:
+        return FAIL, f"depth edges do not follow image edges ({where})"
+
+    def off(value, ci, limit):
+        return abs(value) > limit and not (ci[0] <= 0 <= ci[1])
+
+    bad = []
+    if est.time_points >= th.align_min_edge_points:
+        if not est.time_interior:
+            bad.append("time offset beyond the searched range")
+        elif off(est.time_offset, est.time_ci, th.align_time_max_s):
+            bad.append("time offset between depth and image")
+    if th.align_judge_shift_zoom:
+        if not est.interior:
+            bad.append("best shift/zoom at the edge of the searched range")
+        bad += [name for name, v, ci, lim in (("x shift", est.shift[0], est.shift_ci[0], th.align_shift_max_px),
+                                              ("y shift", est.shift[1], est.shift_ci[1], th.align_shift_max_px),
+                                              ("zoom", est.zoom, est.zoom_ci, th.align_zoom_max))
+                if off(v, ci, lim)]
+    if bad:
+        return FAIL, f"depth is misaligned with the image: {', '.join(bad)} ({where})"
+    near = th.near_threshold
+    close = abs(est.time_offset) > near * th.align_time_max_s or est.contrast < th.align_min_contrast / near
+    if th.align_judge_shift_zoom:
+        close |= (abs(est.shift[0]) > near * th.align_shift_max_px or abs(est.shift[1]) > near * th.align_shift_max_px
+                  or abs(est.zoom) > near * th.align_zoom_max)
+    if close:
+        return WARN, f"alignment near a threshold ({where})"
+    return PASS, where

@@ -1,0 +1,315 @@
+"""The report of a validation run: ``summary.json`` (every check with its figures and offending items), a
+one-screen text summary, and ``report.html``, one self-contained page (images inline as PNG data URIs, no
+external reference) with, per source: the table of figures, a contact sheet of one clip's frames with depth
+overlaid, a bird's-eye view of that clip's point maps fused through its poses with the trajectory, histograms
+of depth and of the warp residual, and the alignment-versus-shift and -zoom curves per scene and camera.
+Plots are drawn with matplotlib's Agg backend.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..atomic import write_bytes_atomic
+from . import alignment
+from .findings import FAIL, LEVELS, PASS, WARN
+from .thresholds import as_table, thresholds_for
+
+MAX_TEXT_OFFENDERS = 3
+
+
+# ------------------------------------------------------------------------------------------------ summary
+
+
+def summary_dict(run) -> dict:
+    out = {"tool": "gwdata validate", "version": __version__, "path": run.path, "name": run.name,
+           "status": run.status, "exit_code": run.exit_code, "strict": run.strict, "options": run.options,
+           "seconds": round(run.seconds, 3), "sources": []}
+    for s in run.sources:
+        d = {"name": s.name, "manifest": s.manifest_path, "depth_kind": s.depth_kind, "error": s.error}
+        if s.manifest is not None:
+            d.update(source=s.manifest.get("source"), split=s.manifest.get("split"),
+                     clips_total=int(s.index.num_rows), shards_total=len(s.manifest["shards"]))
+        if s.result is not None:
+            r = s.result
+            sts = [c.status for c in r.checks.values()]
+            d.update(status=FAIL if FAIL in sts else WARN if WARN in sts else PASS,
+                     clips_checked=r.clips, clips_selected=len(s.checked), shards_hashed=len(s.hashed),
+                     frames_checked=r.frames, transitions_checked=r.transitions, seconds=round(s.seconds, 3),
+                     decode_s=round(r.decode_s, 3), check_s=round(r.check_s, 3),
+                     checks={k: c.to_dict() for k, c in r.checks.items()},
+                     alignment={k: e.to_dict() for k, e in s.alignment.items()},
+                     histograms={"depth_m": r.depth_hist.to_dict(), "warp_residual": r.warp_hist.to_dict()},
+                     thresholds={k: v for k, v in thresholds_for(s.depth_kind).__dict__.items()})
+        else:
+            d["status"] = FAIL
+        out["sources"].append(d)
+    if run.mix:
+        out["mix"] = {"path": run.mix["path"], "checks": {k: c.to_dict() for k, c in run.mix["checks"].items()}}
+    return _jsonable(out)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return None if math.isnan(v) else ("inf" if v == math.inf else "-inf" if v == -math.inf else v)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, str):
+        return v
+    a = abs(v)
+    return f"{v:.3g}" if (a >= 1e-3 and a < 1e4) or a == 0 else f"{v:.2e}"
+
+
+def text_summary(summary: dict) -> str:
+    """The one-screen summary: a verdict line, one line per source and level, then each warning or failure."""
+    lines = [f"gwdata validate {summary['path']}: {summary['status'].upper()} (exit {summary['exit_code']}"
+             f"{', strict' if summary['strict'] else ''})"]
+    for s in summary["sources"]:
+        if s.get("error"):
+            lines.append(f"{s['name']}: cannot be read: {s['error']}")
+            continue
+        lines.append(f"{s['name']} ({s['depth_kind']}): {s['clips_checked']} of {s['clips_total']} clips, "
+                     f"{s['frames_checked']} frames, {s['shards_hashed']} of {s['shards_total']} shards hashed, "
+                     f"{s['seconds']:.1f} s: {s['status'].upper()}")
+        checks = s["checks"]
+        for level in LEVELS:
+            parts = [f"{k.split('.', 1)[1]} {c['status']}" for k, c in checks.items() if c["level"] == level]
+            lines.append(f"  {level:9s} " + ", ".join(parts))
+        for k, c in checks.items():
+            if c["status"] not in (FAIL, WARN):
+                continue
+            n_fail, n_warn = c["counts"][FAIL], c["counts"][WARN]
+            fig = f"; worst {c['figure']} {_fmt(c['worst'])} (threshold {_fmt(c['threshold'])})" \
+                if c["worst"] is not None and c["threshold"] is not None else ""
+            lines.append(f"  {c['status'].upper()} {k}: {n_fail} failed, {n_warn} warned{fig}")
+            for o in [o for o in c["offending"] if o["status"] == c["status"]][:MAX_TEXT_OFFENDERS]:
+                lines.append(f"      {o['item']}: {o['reason']}"[:220])
+    if "mix" in summary:
+        for k, c in summary["mix"]["checks"].items():
+            lines.append(f"mix {k}: {c['status']}" + "".join(f"; {o['reason']}" for o in c["offending"][:2])
+                         + "".join(f"; note: {n}" for n in c["notes"][:2]))
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------ figures
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _sample_clip(src):
+    """A clip to draw (fully decoded): the first checked clip with a trajectory, else the first checked clip."""
+    from ..dataset import open_dataset
+    if not src.checked:
+        return None
+    traj = src.index.column("trajectory_available").to_pylist()
+    pick = next((i for i in src.checked if traj[i]), src.checked[0])
+    try:
+        return open_dataset(src.manifest_path)[int(pick)]
+    except Exception:  # a corrupt clip is already a failed integrity check; draw nothing for it
+        return None
+
+
+def contact_sheet(clip) -> str:
+    import matplotlib.pyplot as plt
+    meta = clip["meta"]
+    F = meta["n_obs"] + meta["n_fut"]
+    cols = min(F, 4)
+    rows = int(math.ceil(F / cols))
+    H, W = meta["image_hw"]
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * cols / W * H * rows / cols * cols / 1.0 + 0.6 * rows),
+                             squeeze=False)
+    d_all = clip["depth"][clip["depth"] > 0]
+    vmax = float(np.percentile(d_all, 95)) if d_all.size else 1.0
+    for k in range(rows * cols):
+        ax = axes[k // cols][k % cols]
+        ax.axis("off")
+        if k >= F:
+            continue
+        ax.imshow(clip["images"][k])
+        d = clip["depth"][k]
+        if meta["depth_kind"] == "dense":
+            ax.imshow(np.ma.masked_where(d <= 0, d), cmap="turbo", alpha=0.45, vmin=0, vmax=vmax)
+        else:
+            v, u = np.nonzero(d > 0)
+            ax.scatter(u, v, c=d[v, u], s=1.5, cmap="turbo", vmin=0, vmax=vmax, linewidths=0)
+        role = "obs" if k < meta["n_obs"] else "fut"
+        ax.set_title(f"f{k} ({role}) {meta['frame_tokens'][k][:10]}", fontsize=7)
+    fig.suptitle(f"{meta['key']}: depth 0-{vmax:.0f} m (turbo)", fontsize=8)
+    return _png(fig)
+
+
+def birds_eye(clip) -> str:
+    import matplotlib.pyplot as plt
+    meta = clip["meta"]
+    F = meta["n_obs"] + meta["n_fut"]
+    fig, ax = plt.subplots(figsize=(5, 5))
+    from .. import geometry
+    for k in range(F):
+        T = clip["T_cur_ego"][k] @ clip["T_ego_cam"][k]
+        if not np.isfinite(T).all():
+            continue
+        P = geometry.unproject_depth(clip["depth"][k], clip["intrinsics"][k])
+        P = P[clip["depth"][k] > 0].astype(np.float64)
+        if P.shape[0] > 15000:
+            P = P[:: int(np.ceil(P.shape[0] / 15000))]
+        Q = geometry.transform_points(T, P)
+        ax.scatter(-Q[:, 1], Q[:, 0], s=0.3, c=[plt.cm.viridis(k / max(F - 1, 1))], linewidths=0, alpha=0.6)
+    pos = clip["T_cur_ego"][:, :3, 3]
+    ok = np.isfinite(pos).all(1)
+    ax.plot(-pos[ok, 1], pos[ok, 0], "o-", color="k", ms=3, lw=1, label="clip frames (T_cur_ego)")
+    if meta["available"]["trajectory"]:
+        tr = clip["trajectory"]
+        ax.plot(-tr[:, 1], tr[:, 0], "s--", color="red", ms=3, lw=1, label="trajectory")
+    ax.set_xlabel("left  <-  y (m, current ego)  ->  right")
+    ax.set_ylabel("x forward (m)")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("point maps fused through T_cur_ego T_ego_cam (colour = frame)", fontsize=8)
+    return _png(fig)
+
+
+def histograms(src) -> str:
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3))
+    for ax, h, label in ((axes[0], src.result.depth_hist, "depth (m)"),
+                         (axes[1], src.result.warp_hist, "warp residual |dz| / z")):
+        e, c = h.edges, h.counts
+        ax.bar(e[:-1], c, width=np.diff(e), align="edge", color="tab:blue")
+        ax.set_xscale("symlog", linthresh=e[1])
+        ax.set_xlabel(label)
+        ax.set_ylabel("pixels" if "depth" in label else "points")
+    th = thresholds_for(src.depth_kind)
+    axes[1].axvline(th.warp_inlier_rel, color="red", ls="--", lw=1, label="inlier tolerance")
+    axes[1].legend(fontsize=7)
+    return _png(fig)
+
+
+def alignment_curves(src, max_streams: int = 6) -> str:
+    import matplotlib.pyplot as plt
+    th = thresholds_for(src.depth_kind)
+    shifts, _, zooms = alignment.grid(th)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3))
+    for stream in list(src.alignment)[:max_streams]:
+        e = src.alignment[stream]
+        axes[0].plot(shifts, e.curve_shift_x, "o-", ms=3, label=stream)
+        axes[1].plot(zooms * 100, e.curve_zoom, "o-", ms=3, label=stream)
+    axes[0].set_xlabel("x shift of the depth (px)")
+    axes[1].set_xlabel("zoom of the depth (%)")
+    for ax in axes:
+        ax.axvline(0, color="k", lw=0.5)
+        ax.set_ylabel("edge score (1 = random)")
+    axes[0].legend(fontsize=6)
+    return _png(fig)
+
+
+# ------------------------------------------------------------------------------------------------ html
+
+_CSS = ("body{font-family:sans-serif;font-size:13px;margin:18px;max-width:1200px}"
+        "table{border-collapse:collapse;margin:8px 0}td,th{border:1px solid #ccc;padding:2px 6px;text-align:left}"
+        ".pass{color:#176617}.warn{color:#a66a00}.fail{color:#b00000;font-weight:bold}.skip{color:#777}"
+        "img{max-width:100%}h2{border-bottom:2px solid #444}pre{background:#f4f4f4;padding:8px;overflow:auto}")
+
+
+def _cls(st):
+    return f'<span class="{st}">{st}</span>'
+
+
+def _checks_table(checks: dict) -> str:
+    rows = ["<tr><th>check</th><th>status</th><th>pass/warn/fail</th><th>figure</th><th>worst</th><th>median</th>"
+            "<th>threshold</th><th>margin</th><th>what it proves</th><th>first offending</th></tr>"]
+    for k, c in checks.items():
+        cnt = c["counts"]
+        first = c["offending"][0] if c["offending"] else None
+        off = html.escape(f"{first['item']}: {first['reason']}"[:300]) if first else ""
+        rows.append(f"<tr><td>{k}</td><td>{_cls(c['status'])}</td><td>{cnt[PASS]}/{cnt[WARN]}/{cnt[FAIL]}</td>"
+                    f"<td>{html.escape(c['figure'] or '')}</td><td>{_fmt(c['worst'])}</td><td>{_fmt(c['median'])}"
+                    f"</td><td>{_fmt(c['threshold'])}</td><td>{_fmt(c['margin'])}</td><td>{html.escape(c['what'])}"
+                    f"</td><td>{off}</td></tr>")
+    return "<table>" + "".join(rows) + "</table>"
+
+
+def _alignment_table(al: dict) -> str:
+    rows = ["<tr><th>scene/camera</th><th>shift x px [95% CI]</th><th>shift y px [95% CI]</th>"
+            "<th>zoom % [95% CI]</th><th>edge score</th><th>edge points</th><th>frames</th></tr>"]
+    for k, e in al.items():
+        rows.append(
+            f"<tr><td>{html.escape(k)}</td><td>{e.shift[0]:+.2f} [{e.shift_ci[0][0]:+.2f}, {e.shift_ci[0][1]:+.2f}]"
+            f"</td><td>{e.shift[1]:+.2f} [{e.shift_ci[1][0]:+.2f}, {e.shift_ci[1][1]:+.2f}]</td><td>"
+            f"{100 * e.zoom:+.2f} [{100 * e.zoom_ci[0]:+.2f}, {100 * e.zoom_ci[1]:+.2f}]</td><td>{e.contrast:.2f}"
+            f"</td><td>{e.points}</td><td>{e.frames}</td></tr>")
+    return "<table>" + "".join(rows) + "</table>"
+
+
+def _img(uri: str, alt: str) -> str:
+    return f'<p><img alt="{html.escape(alt)}" src="{uri}"></p>'
+
+
+def report_html(run, summary: dict) -> str:
+    import matplotlib
+    matplotlib.use("Agg")
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>gwdata validate {html.escape(run.name)}"
+             f"</title><style>{_CSS}</style></head><body>",
+             f"<h1>gwdata validate: {html.escape(run.name)} {_cls(summary['status'])}</h1>",
+             f"<pre>{html.escape(text_summary(summary))}</pre>"]
+    for src, s in zip(run.sources, summary["sources"]):
+        parts.append(f"<h2>{html.escape(src.name)} {_cls(s['status'])}</h2>")
+        if src.error or src.result is None:
+            parts.append(f"<p>{html.escape(src.error or 'not checked')}</p>")
+            continue
+        parts.append(f"<p>{html.escape(src.manifest_path)}: depth kind <b>{src.depth_kind}</b>, "
+                     f"{s['clips_checked']} of {s['clips_total']} clips, {s['frames_checked']} frames, "
+                     f"{s['transitions_checked']} warp transitions, {s['seconds']:.1f} s "
+                     f"(decode {s['decode_s']:.1f} s, checks {s['check_s']:.1f} s in the workers)</p>")
+        parts.append("<h3>Figures</h3>" + _checks_table(s["checks"]))
+        clip = _sample_clip(src)
+        if clip is not None:
+            parts.append("<h3>Contact sheet</h3>" + _img(contact_sheet(clip), "contact sheet"))
+            parts.append("<h3>Bird's-eye view</h3>" + _img(birds_eye(clip), "bird's-eye view"))
+        parts.append("<h3>Histograms</h3>" + _img(histograms(src), "histograms"))
+        if src.alignment:
+            parts.append("<h3>Image-depth alignment</h3>" + _alignment_table(src.alignment)
+                         + _img(alignment_curves(src), "alignment curves"))
+    if run.mix:
+        parts.append("<h2>Mix</h2>" + _checks_table(summary["mix"]["checks"]))
+    rows = "".join(f"<tr><td>{n}</td><td>{_fmt(a) if not isinstance(a, (bool, tuple)) else a}</td>"
+                   f"<td>{_fmt(b) if not isinstance(b, (bool, tuple)) else b}</td></tr>" for n, a, b in as_table())
+    parts.append(f"<h2>Thresholds</h2><table><tr><th>name</th><th>lidar</th><th>dense</th></tr>{rows}</table>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_report(run, folder) -> dict:
+    """Write ``summary.json`` and ``report.html`` into ``folder``; returns the summary dict."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    summary = summary_dict(run)
+    write_bytes_atomic(folder / "summary.json", (json.dumps(summary, indent=1, sort_keys=False) + "\n").encode())
+    write_bytes_atomic(folder / "report.html", report_html(run, summary).encode())
+    return summary

@@ -1,0 +1,259 @@
+"""Check one chunk of a dataset's clips (a worker's job): decode each stored frame once, run every per-frame,
+per-transition and per-clip check, and return mergeable, bounded results.
+
+Frames shared by overlapping clips are decoded and checked once: decoded frames are cached by (scene, camera,
+frame token, CRC32 of the stored bytes), and warp transitions by their two tokens and the bytes of their
+``rel_pose``. Caches hold one stream at a time (they are cleared when the scene or camera changes) and at most
+a few clips' frames, so memory stays bounded.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+import zipfile
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .. import clip as clipfmt
+from ..dataset import open_dataset
+from ..errors import GwdataError
+from ..shards import RangeReader
+from . import alignment, chain, integrity, schema, values, warp
+from .catalog import new_checks
+from .findings import FAIL, PASS, Histogram, status_of
+from .thresholds import thresholds_for
+
+SMALL_FIELDS = ("meta", "intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory",
+                "ego_status", "ego_status_valid", "agents")
+DEPTH_BINS = np.concatenate([[0.0], np.geomspace(0.1, 300.0, 61)])
+WARP_BINS = np.concatenate([[0.0], np.geomspace(1e-4, 2.0, 57)])
+
+
+@dataclass
+class ChunkResult:
+    """What a worker returns for its clips (everything mergeable; sizes independent of the clip count)."""
+    depth_kind: str
+    checks: dict
+    depth_hist: Histogram = field(default_factory=lambda: Histogram(DEPTH_BINS))
+    warp_hist: Histogram = field(default_factory=lambda: Histogram(WARP_BINS))
+    align: dict = field(default_factory=dict)        # "scene/camera" -> AlignmentAccumulator
+    formats: set = field(default_factory=set)        # distinct (schema, n_obs, n_fut, step, H, W, depth_kind)
+    clips: int = 0
+    frames: int = 0
+    transitions: int = 0
+    decode_s: float = 0.0
+    check_s: float = 0.0
+
+    def merge(self, other: "ChunkResult"):
+        for k, c in other.checks.items():
+            self.checks[k].merge(c)
+        self.depth_hist.merge(other.depth_hist)
+        self.warp_hist.merge(other.warp_hist)
+        for k, acc in other.align.items():
+            if k in self.align:
+                self.align[k].merge(acc)
+            else:
+                self.align[k] = acc
+        self.formats |= other.formats
+        for k in ("clips", "frames", "transitions", "decode_s", "check_s"):
+            setattr(self, k, getattr(self, k) + getattr(other, k))
+
+
+class _LRU(OrderedDict):
+    def __init__(self, cap):
+        super().__init__()
+        self.cap = cap
+
+    def put(self, k, v):
+        self[k] = v
+        self.move_to_end(k)
+        while len(self) > self.cap:
+            self.popitem(last=False)
+
+
+_FRAME_MEMBER = re.compile(r"^f(\d+)(\..+)$")
+
+
+class ChunkScanner:
+    """Runs the checks over clips of one dataset in stored order (one instance per worker job).
+
+    Clips are walked segment by segment (format v2: a segment stores each frame of a stream once). Every member
+    is read through :meth:`gwdata.ClipDataset.read_members`, which checks it against the CRC32 in the index; a
+    segment frame (segment key, frame number inside the segment) is decoded and checked once however many clips
+    hold it.
+    """
+
+    def __init__(self, manifest_path: str, depth_kind: str):
+        self.ds = open_dataset(manifest_path)
+        self.kind = depth_kind
+        self.th = thresholds_for(depth_kind)
+        self.result = ChunkResult(depth_kind, new_checks(self.th))
+        self.checks = self.result.checks
+        self.reader = RangeReader()
+        self.folder = self.ds.folder
+        self._segment = None
+        self._frames = _LRU(64)
+        self._warps = _LRU(64)
+
+    # ------------------------------------------------------------------ integrity of one clip's bytes
+    def _headers(self, row: dict) -> list:
+        """Problems of the tar headers in front of each member the index lists for this clip."""
+        path = str(self.folder / row["shard"])
+        start = int(row["segment_start"])
+        problems = []
+        for name, off, size in zip(row["member_names"], row["member_offsets"], row["member_sizes"]):
+            want = name
+            m = _FRAME_MEMBER.match(name)
+            if m:  # clip frame i is segment frame segment_start + i
+                want = f"f{start + int(m.group(1))}{m.group(2)}"
+            try:
+                p = integrity.header_problem(path, self.reader.read, int(off), int(size), want, row["segment"])
+            except GwdataError as e:
+                p = str(e)
+            if p:
+                problems.append(p)
+        return problems
+
+    def _read(self, i: int, row: dict):
+        problems = self._headers(row)
+        self.checks["integrity.index"].add(row["key"], FAIL if problems else PASS, reason="; ".join(problems[:2]))
+        try:
+            members = self.ds.read_members(i)
+        except GwdataError as e:
+            self.checks["integrity.members"].add(row["key"], FAIL, reason=str(e))
+            return None
+        self.checks["integrity.members"].add(row["key"], PASS)
+        return None if problems else members
+
+    # ------------------------------------------------------------------ frames (decoded once)
+    def _frame(self, meta, i: int, members: dict):
+        """(image or None, depth or None, first time seen, frame key) of clip frame i."""
+        key = (meta.get("segment"), int(meta.get("segment_start", 0)) + i, meta["frame_tokens"][i])
+        hit = self._frames.get(key)
+        if hit is not None:
+            return hit[0], hit[1], False, key
+        jpg = members.get(clipfmt.image_member(i))
+        png = members.get(clipfmt.depth_member(i))
+        image = clipfmt.decode_jpeg(jpg) if jpg is not None else None
+        depth = clipfmt.decode_depth_png(png) if png is not None else None
+        self._frames.put(key, (image, depth))
+        return image, depth, True, key
+
+    def scan(self, indices, rows):
+        for i, row in zip(indices, rows):
+            self._scan_clip(int(i), row)
+        self.reader.close()
+        return self.result
+
+    def _scan_clip(self, i, row):
+        r, th, checks = self.result, self.th, self.checks
+        t0 = time.perf_counter()
+        if row["segment"] != self._segment:
+            self._segment = row["segment"]
+            self._frames.clear()
+            self._warps.clear()
+        members = self._read(i, row)
+        if members is None:
+            checks["integrity.decode"].add(row["key"], FAIL, reason=f"clip {row['key']} in {row['shard']} not "
+                                                                    "decoded: its bytes are not intact")
+            return
+        try:
+            clip = clipfmt.decode_clip(members, fields=SMALL_FIELDS)
+            meta = clip["meta"]
+            F = meta["n_obs"] + meta["n_fut"]
+            frames = [self._frame(meta, k, members) for k in range(F)]
+        except (ValueError, KeyError, TypeError, OSError, zipfile.BadZipFile, cv2.error) as e:
+            checks["integrity.decode"].add(row["key"], FAIL, reason=f"clip {row['key']} in {row['shard']} does not "
+                                                                    f"decode ({type(e).__name__}: {e})")
+            return
+        checks["integrity.decode"].add(row["key"], PASS)
+        t1 = time.perf_counter()
+        r.decode_s += t1 - t0
+        r.clips += 1
+        if not schema.check_clip(clip, checks, th):
+            r.check_s += time.perf_counter() - t1
+            return
+        hw = tuple(meta["image_hw"])
+        r.formats.add((meta["schema_version"], meta["n_obs"], meta["n_fut"], float(meta["step_s"]), hw,
+                       meta["depth_kind"]))
+        av = meta["available"]
+        key = meta["key"]
+        stream_key = f"{meta['scene']}/{meta['camera']}"
+        for k, (image, depth, new, fkey) in enumerate(frames):
+            if not new:
+                continue
+            item = f"{stream_key}/{meta['frame_tokens'][k]}"
+            r.frames += 1
+            if not schema.check_frame(item, image, depth, av["image"][k], av["depth"][k], hw, checks):
+                continue
+            if depth is not None:
+                values.check_depth(item, depth, th, checks, r.depth_hist)
+            if image is not None and depth is not None:
+                motion = _motion(clip, k)
+                scores, tscores, n = alignment.frame_scores(image, depth, clip["intrinsics"][k], self.kind, th,
+                                                            motion)
+                acc = r.align.get(stream_key)
+                if acc is None:
+                    acc = r.align[stream_key] = alignment.AlignmentAccumulator.empty(th)
+                acc.add(meta["frame_tokens"][k], scores, tscores, n, motion is not None)
+        values.check_clip(clip, th, checks)
+        chain.check_clip(clip, th, checks)
+        self._warp_clip(clip, frames, key)
+        r.check_s += time.perf_counter() - t1
+
+    def _warp_clip(self, clip, frames, key):
+        th = self.th
+        meta = clip["meta"]
+        rel, K = clip["rel_pose"], clip["intrinsics"]
+        medians, shares = [], []
+        for t in range(1, len(frames)):
+            d0, d1 = frames[t - 1][1], frames[t][1]
+            if d0 is None or d1 is None or not np.isfinite(rel[t]).all():
+                continue
+            wkey = (frames[t - 1][3], frames[t][3], rel[t].tobytes(), K[t - 1].tobytes(), K[t].tobytes())
+            res = self._warps.get(wkey)
+            if res is None:
+                resid = warp.warp_residuals(d0, K[t - 1], d1, K[t], rel[t], self.kind, th)
+                self.result.warp_hist.add(resid)
+                self.result.transitions += 1
+                if resid.size >= th.warp_min_points:
+                    res = (float(np.median(resid)), float(np.mean(resid <= th.warp_inlier_rel)), resid.size)
+                else:
+                    res = (float("inf"), 0.0, resid.size)
+                self._warps.put(wkey, res)
+            medians.append(res[0])
+            shares.append(res[1])
+        if not medians:
+            return
+        med, share = float(np.median(medians)), float(np.mean(shares))
+        why = (f"median warp residual {med:.2%}, {share:.0%} of co-visible points agree within "
+               f"{th.warp_inlier_rel:.0%} over {len(medians)} transitions")
+        if not np.isfinite(med):
+            why = f"a transition has fewer than {th.warp_min_points} co-visible points; " + why
+        self.checks["geometry.warp"].add(key, status_of(med, th.warp_median_max, "max", th.near_threshold),
+                                         med if np.isfinite(med) else None, why)
+        self.checks["geometry.warp_inliers"].add(key, status_of(share, th.warp_inlier_min, "min",
+                                                                th.near_threshold), share, why)
+
+
+def _motion(clip, k: int):
+    """(T_later<-earlier camera motion (4, 4), seconds) around clip frame k from rel_pose, or None."""
+    rel = clip["rel_pose"]
+    t = np.asarray(clip["meta"]["timestamps_us"], dtype=np.float64) * 1e-6
+    F = rel.shape[0]
+    for a, b in ((k, k + 1), (k - 1, k)):
+        if 0 <= a and b < F and np.isfinite(rel[b]).all() and t[b] > t[a]:
+            return rel[b], float(t[b] - t[a])
+    return None
+
+
+def scan_job(job: dict) -> ChunkResult:
+    """Worker entry point: job = {manifest, depth_kind, indices}."""
+    scanner = ChunkScanner(job["manifest"], job["depth_kind"])
+    cols = ["key", "shard", "segment", "segment_start", "member_names", "member_offsets", "member_sizes"]
+    rows = scanner.ds.index.select(cols).take(np.asarray(job["indices"], dtype=np.int64)).to_pylist()
+    return scanner.scan(job["indices"], rows)

@@ -1,0 +1,181 @@
+"""Level 2, schema: keys, dtypes and shapes of the clip format; availability flags against the data; no NaN or
+inf where data is marked available; rotation blocks orthonormal with det +1.
+
+Per clip (:func:`check_clip`, the small arrays and the meta) and per stored frame (:func:`check_frame`, once per
+frame however many clips share it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import clip as clipfmt
+from .findings import FAIL, PASS, WARN
+from .thresholds import DEPTH_KINDS
+
+SCHEMA_VERSIONS = (clipfmt.SCHEMA_VERSION,)
+META_KEYS = ("schema_version", "source", "split", "scene", "camera", "key", "current_token", "frame_tokens",
+             "timestamps_us", "n_obs", "n_fut", "step_s", "image_hw", "ego_origin", "depth_kind", "converter",
+             "options_hash", "available")
+AVAILABLE_KEYS = ("image", "depth", "pose", "trajectory", "ego_status", "agents")
+
+
+def _layout(F: int, n_agents: int) -> dict:
+    """{field: (dtype kind, shape)} of the small arrays of a clip with F frames and n_agents agents."""
+    P = clipfmt.TRAJECTORY_POSES
+    return {"intrinsics": (np.float32, (F, 3, 3)), "T_ego_cam": (np.float64, (F, 4, 4)),
+            "rel_pose": (np.float64, (F, 4, 4)), "pose_enc": (np.float32, (F, 9)),
+            "T_cur_ego": (np.float64, (F, 4, 4)), "trajectory": (np.float32, (P, 3)),
+            "ego_status": (np.float32, (10,)), "ego_status_valid": (np.bool_, (10,)),
+            "agents.boxes": (np.float32, (P + 1, n_agents, 7)), "agents.valid": (np.bool_, (P + 1, n_agents))}
+
+
+def meta_problems(meta) -> list:
+    """One-line problems of a clip meta (missing keys, wrong types, list lengths against F)."""
+    if not isinstance(meta, dict):
+        return ["meta is not a JSON object"]
+    out = [f"meta lacks {k!r}" for k in META_KEYS if k not in meta]
+    if out:
+        return out
+    if meta["schema_version"] not in SCHEMA_VERSIONS:
+        out.append(f"unknown schema_version {meta['schema_version']!r}")
+    n_obs, n_fut = meta["n_obs"], meta["n_fut"]
+    if not (isinstance(n_obs, int) and isinstance(n_fut, int) and n_obs >= 1 and n_fut >= 0):
+        return out + [f"n_obs/n_fut not valid counts ({n_obs!r}, {n_fut!r})"]
+    F = n_obs + n_fut
+    hw = meta["image_hw"]
+    if not (isinstance(hw, list) and len(hw) == 2 and all(isinstance(x, int) and x > 0 for x in hw)):
+        out.append(f"image_hw {hw!r} is not [H, W]")
+    if meta["depth_kind"] not in DEPTH_KINDS:
+        out.append(f"depth_kind {meta['depth_kind']!r} not in {DEPTH_KINDS}")
+    for k in ("frame_tokens", "timestamps_us"):
+        if not isinstance(meta[k], list) or len(meta[k]) != F:
+            out.append(f"meta.{k} does not hold {F} entries")
+    av = meta["available"]
+    if not isinstance(av, dict) or any(k not in av for k in AVAILABLE_KEYS):
+        return out + ["meta.available lacks some of " + ", ".join(AVAILABLE_KEYS)]
+    for k in ("image", "depth", "pose"):
+        if not isinstance(av[k], list) or len(av[k]) != F:
+            out.append(f"meta.available.{k} does not hold {F} flags")
+    if not (isinstance(meta["step_s"], (int, float)) and meta["step_s"] > 0):
+        out.append(f"step_s {meta['step_s']!r} is not a positive number")
+    return out
+
+
+def _rot_dev(T) -> float:
+    """Largest deviation of 4x4 transforms (N, 4, 4) from rigid: |R R^T - I|, |det R - 1|, |last row - e4|."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape[0] == 0:
+        return 0.0
+    R = T[:, :3, :3]
+    orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max()
+    det = np.abs(np.linalg.det(R) - 1).max()
+    row = np.abs(T[:, 3] - np.array([0, 0, 0, 1.0])).max()
+    return float(max(orth, det, row))
+
+
+def check_clip(clip: dict, checks: dict, th) -> bool:
+    """Schema checks of one clip's meta and small arrays; returns False when the layout is too broken for the
+    value and geometry checks to run on it."""
+    meta = clip["meta"]
+    key = str(meta.get("key", "?")) if isinstance(meta, dict) else "?"
+    problems = meta_problems(meta)
+    if problems:
+        checks["schema.layout"].add(key, FAIL, reason="; ".join(problems[:3]))
+        return False
+    F = meta["n_obs"] + meta["n_fut"]
+    agents = clip.get("agents") or {}
+    n = int(np.asarray(agents.get("track_ids", np.zeros(0))).shape[0])
+    arrays = dict(clip)
+    arrays["agents.boxes"] = agents.get("boxes")
+    arrays["agents.valid"] = agents.get("valid")
+    for name, (dtype, shape) in _layout(F, n).items():
+        a = arrays.get(name)
+        if a is None or not isinstance(a, np.ndarray) or a.dtype != dtype or a.shape != shape:
+            got = "missing" if a is None else f"{getattr(a, 'dtype', type(a).__name__)} {getattr(a, 'shape', '')}"
+            problems.append(f"{name}: {got}, expected {np.dtype(dtype).name} {shape}")
+    cats = np.asarray(agents.get("categories", np.zeros(0, str)))
+    if cats.shape != (n,) or not set(cats.tolist()) <= set(clipfmt.AGENT_CATEGORIES):
+        problems.append("agents.categories: wrong length or unknown categories")
+    if problems:
+        checks["schema.layout"].add(key, FAIL, reason="; ".join(problems[:3]))
+        return False
+    checks["schema.layout"].add(key, PASS)
+
+    av = meta["available"]
+    pose = np.asarray(av["pose"], bool)
+    c = meta["n_obs"] - 1
+    rel_ok = np.zeros(F, bool)
+    rel_ok[0] = True
+    rel_ok[1:] = pose[1:] & pose[:-1]
+    cur_ok = pose & pose[c]
+    bad = []
+    finite_rel = np.isfinite(clip["rel_pose"]).all(axis=(1, 2))
+    finite_enc = np.isfinite(clip["pose_enc"]).all(axis=1)
+    finite_cur = np.isfinite(clip["T_cur_ego"]).all(axis=(1, 2))
+    if np.any(rel_ok & ~finite_rel) or np.any(rel_ok & ~finite_enc):
+        bad.append(f"rel_pose/pose_enc not finite at available frames {np.flatnonzero(rel_ok & ~finite_rel).tolist()}")
+    if np.any(cur_ok & ~finite_cur):
+        bad.append(f"T_cur_ego not finite at available frames {np.flatnonzero(cur_ok & ~finite_cur).tolist()}")
+    for name in ("intrinsics", "T_ego_cam"):
+        if not np.isfinite(clip[name]).all():
+            bad.append(f"{name} not finite")
+    if av["trajectory"] and not np.isfinite(clip["trajectory"]).all():
+        bad.append("trajectory marked available but not finite")
+    valid = clip["ego_status_valid"]
+    if not np.isfinite(clip["ego_status"][valid]).all():
+        bad.append("ego_status not finite where ego_status_valid")
+    bv = agents["valid"]
+    if n and not np.isfinite(agents["boxes"][bv]).all():
+        bad.append("agent boxes not finite where valid")
+    checks["schema.finite"].add(key, FAIL if bad else PASS, reason="; ".join(bad))
+
+    flags = []
+    if np.any(~rel_ok[1:] & finite_rel[1:]):
+        flags.append("rel_pose finite where a pose is flagged unavailable")
+    if bool(av["trajectory"]) == bool(np.isnan(clip["trajectory"]).all()):
+        flags.append("available.trajectory disagrees with the trajectory's NaNs")
+    if not np.array_equal(valid, np.isfinite(clip["ego_status"])):
+        flags.append("ego_status_valid disagrees with the NaNs of ego_status")
+    if bool(av["ego_status"]) != bool(np.isfinite(clip["ego_status"][0])):
+        flags.append("available.ego_status disagrees with ego_status[0]")
+    if not av["agents"] and n:
+        flags.append("agents flagged unavailable but boxes are stored")
+    missing = [f"{k}{np.flatnonzero(~np.asarray(av[k], bool)).tolist()}" for k in ("image", "depth", "pose")
+               if not all(av[k])]
+    if flags:
+        checks["schema.availability"].add(key, FAIL, reason="; ".join(flags))
+    elif missing:
+        checks["schema.availability"].add(key, WARN, reason="flagged unavailable: " + ", ".join(missing))
+    else:
+        checks["schema.availability"].add(key, PASS)
+
+    blocks = [clip["T_ego_cam"], clip["rel_pose"][rel_ok & finite_rel], clip["T_cur_ego"][cur_ok & finite_cur]]
+    dev = max(_rot_dev(b) for b in blocks)
+    q = clip["pose_enc"][finite_enc, 3:7].astype(np.float64)
+    qdev = float(np.abs(np.linalg.norm(q, axis=1) - 1).max()) if q.size else 0.0
+    neg_w = bool(np.any(q[:, 3] < 0)) if q.size else False
+    st = FAIL if dev > th.rotation_orthonormal or qdev > th.pose_enc_quat_norm or neg_w else PASS
+    reason = f"max deviation {dev:.2e}, quaternion norm off by {qdev:.1e}" + (", w < 0" if neg_w else "")
+    checks["schema.rotations"].add(key, st, dev, reason if st == FAIL else "")
+    return True
+
+
+def check_frame(item: str, image, depth, image_available: bool, depth_available: bool, hw, checks: dict):
+    """Schema of one stored frame: dtypes and shapes, zeros where unavailable, finite non-negative depth."""
+    H, W = hw
+    bad = []
+    if image is not None:
+        if image.dtype != np.uint8 or image.shape != (H, W, 3):
+            bad.append(f"image {image.dtype} {image.shape}, expected uint8 {(H, W, 3)}")
+        elif not image_available and image.any():
+            bad.append("image flagged unavailable but not zero")
+    if depth is not None:
+        if depth.dtype != np.float32 or depth.shape != (H, W):
+            bad.append(f"depth {depth.dtype} {depth.shape}, expected float32 {(H, W)}")
+        elif not depth_available and depth.any():
+            bad.append("depth flagged unavailable but not zero")
+        elif not np.isfinite(depth).all() or (depth < 0).any():
+            bad.append("depth holds NaN, inf or negative values")
+    checks["schema.layout"].add(item, FAIL if bad else PASS, reason="; ".join(bad))
+    return not bad

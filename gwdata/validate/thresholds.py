@@ -1,0 +1,119 @@
+"""Every threshold of ``gwdata validate``, in one place, per source kind (``meta.depth_kind``).
+
+Two kinds exist: ``lidar`` (sparse depth projected from LiDAR sweeps: nuScenes, OpenScene/NAVSIM) and ``dense``
+(rendered or estimated per-pixel depth: ParallelDomain, RealDriveSim). docs/validation.md lists each value with the
+reason for it and the margin the clean synthetic conversions keep against it; change them here only.
+
+Units: metres, seconds, radians, pixels of the stored image unless a name says otherwise. "rel" = relative
+(a fraction of the quantity compared).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+DEPTH_KINDS = ("lidar", "dense")
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    # ---- schema
+    rotation_orthonormal: float = 1e-6       # max |R R^T - I| and |det R - 1| of every stored rotation block
+    pose_enc_quat_norm: float = 1e-5         # | |q| - 1 | of the stored float32 quaternions
+
+    # ---- values: depth per available frame
+    depth_density_min: float = 0.002         # share of pixels with depth
+    depth_density_max: float = 1.0
+    depth_min_m: float = 0.1                 # smallest valid depth
+    depth_median_min_m: float = 2.0          # median of the valid depths: mm / cm / inverse depth land far off
+    depth_median_max_m: float = 150.0
+    # ---- values: intrinsics
+    fov_w_min_deg: float = 15.0
+    fov_w_max_deg: float = 170.0
+    aspect_tolerance: float = 0.05           # |fy / fx - 1|: square pixels up to 5 %
+    principal_point_margin_px: float = 0.5   # inside [-0.5, W - 0.5] (pixel-centre convention)
+    fov_vs_focal_rel: float = 1e-4           # pose_enc FoV against the focal lengths of ``intrinsics`` (float32)
+    # ---- values: pose encoding and time
+    pose_enc_translation_m: float = 1e-4     # decoded pose_enc against rel_pose (float32 storage of t)
+    pose_enc_rotation_rad: float = 2e-5
+    step_tolerance: float = 0.2              # |dt - step| / step between consecutive clip frames (the converter's)
+    # ---- values: vehicle limits (finite differences of T_cur_ego at the clip step, and ego_status)
+    speed_max: float = 70.0                  # m/s (250 km/h)
+    accel_max: float = 12.0                  # m/s^2 (beyond 1.2 g)
+    yaw_rate_max: float = 1.5                # rad/s
+    tilt_step_max_rad: float = math.radians(5.0)   # roll/pitch change between adjacent frames
+    # ---- values: camera mounting (T_ego_cam)
+    camera_down_max_deg: float = 30.0        # angle between the camera's y axis and ego -z (cameras are upright)
+    camera_height_min_m: float = 0.0         # camera above the ego origin (origins sit at most ~0.5 m above ground)
+    camera_height_max_m: float = 4.0
+
+    # ---- warp consistency (frame t-1's point map through rel_pose into frame t)
+    warp_inlier_rel: float = 0.05            # a point agrees when |z_warped - z_t| / z_t is below this
+    warp_median_max: float = 0.02            # per clip: median relative residual
+    warp_inlier_min: float = 0.6             # per clip: share of co-visible points that agree
+    warp_min_points: int = 30                # fewer co-visible points in a transition: it counts as all outliers
+    warp_edge_ratio: float = 1.05            # dense: bilinear interpolation never crosses a larger depth step
+    warp_fit_rel: float = 0.02               # lidar: local plane fits of inverse depth with a larger RMS are refused
+
+    # ---- chain consistency
+    chain_translation_m: float = 1e-5        # rel_pose against inv(T_ego_cam_t) inv(T_cur_ego_t) T_cur_ego_t-1 T_ego_cam_t-1
+    chain_rotation_rad: float = 1e-6
+    trajectory_position_m: float = 0.02      # trajectory against T_cur_ego of the future frames
+    trajectory_heading_rad: float = 2e-3     # (covers the zyx / pyquaternion heading conventions)
+    velocity_abs: float = 0.5                # ego_status (vx, vy) against central differences of T_cur_ego, m/s
+    velocity_rel: float = 0.1                # ... plus this share of the speed
+    heading_min_chord_m: float = 2.0         # heading vs travel only over chords at least this long
+    heading_residual_rad: float = math.radians(1.0)  # chord direction vs mean heading, after the lever-arm fit
+    lever_arm_max_m: float = 4.0             # fitted ego-origin offset ahead of the rear axle must be plausible
+    slope_max: float = 0.2                   # |dz| / |dxy| of a chord in the ego frame (20 % grade)
+
+    # ---- image-depth alignment (per scene and camera, accumulated over frames)
+    align_depth_step: float = 0.1            # a depth edge: the neighbour is this much (relative) farther
+    align_min_edge_points: int = 300         # fewer depth-edge points in a scene/camera: no verdict (warning)
+    align_min_contrast: float = 1.15         # edge score at the best alignment (1.0 = edges land at random)
+    align_shift_max_px: float = 1.0          # |estimated shift| beyond this, with a CI excluding 0, fails
+    align_zoom_max: float = 0.006            # |estimated zoom| beyond this (0.6 %), with a CI excluding 0, fails
+    align_shift_grid_px: int = 3             # searched shifts: -3 .. 3 px in x (and y where estimated)
+    align_estimate_y: bool = False           # lidar: scan-line edges are vertical structures, blind to y shifts
+    align_zoom_grid: tuple = (-0.04, 0.04, 0.005)  # searched zooms (start, stop, step)
+    align_time_grid: tuple = (-0.1, 0.1, 0.005)   # searched depth-after-image time offsets, s
+    align_time_max_s: float = 0.020          # |estimated time offset| beyond this, with a CI excluding 0, fails
+    align_judge_shift_zoom: bool = False     # lidar: shift/zoom are reported only (moving agents and few edges
+                                             # leave false peaks); the time offset is judged
+
+    # ---- warnings: a figure this close to its threshold (share of the threshold) is a warning
+    near_threshold: float = 0.8
+
+
+_LIDAR = Thresholds()
+_DENSE = replace(
+    _LIDAR,
+    depth_density_min=0.3,                   # dense depth covers everything but the sky
+    depth_min_m=0.05,
+    depth_median_min_m=1.0,
+    depth_median_max_m=250.0,
+    warp_inlier_rel=0.02,
+    warp_median_max=0.01,
+    warp_inlier_min=0.7,
+    warp_min_points=200,
+    align_min_edge_points=500,
+    align_min_contrast=1.3,
+    align_shift_max_px=0.5,
+    align_zoom_max=0.004,
+    align_estimate_y=True,
+    align_time_max_s=0.010,
+    align_judge_shift_zoom=True,
+)
+
+BY_KIND = {"lidar": _LIDAR, "dense": _DENSE}
+
+
+def thresholds_for(depth_kind: str) -> Thresholds:
+    """The thresholds of a source kind; an unknown kind gets the lenient sparse (``lidar``) set."""
+    return BY_KIND.get(depth_kind, _LIDAR)
+
+
+def as_table() -> list:
+    """[(name, lidar value, dense value)] of every threshold, for the report and docs/validation.md."""
+    return [(f.name, getattr(_LIDAR, f.name), getattr(_DENSE, f.name)) for f in fields(Thresholds)]

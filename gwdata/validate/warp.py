@@ -1,0 +1,128 @@
+"""Level 4, warp consistency: frame t-1's point map carried through ``rel_pose[t]`` into frame t must meet the
+depth frame t measured, wherever both see the same static surface.
+
+The warped points are projected with frame t's intrinsics and compared with frame t's depth interpolated at
+their sub-pixel positions. Inverse depth is interpolated, because it is affine in the image for a plane, so
+ground and walls interpolate exactly:
+
+- dense depth: bilinear between the 4 neighbouring pixels, only where the 4 agree within ``warp_edge_ratio``;
+- sparse LiDAR depth: a least-squares plane fitted to the inverse depth of the valid pixels in a small window
+  (:class:`SparseTarget`), only where the fit is supported and has a small residual (no depth step inside).
+
+The residual of a point is |z_warped - z_t| / z_t. Moving agents and disocclusions are outliers; the figures
+are the median residual and the share of points within ``warp_inlier_rel`` of the depth.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def _bilinear_inverse_depth(depth, u, v, ratio):
+    H, W = depth.shape
+    u0 = np.clip(np.floor(u).astype(np.int64), 0, W - 2)
+    v0 = np.clip(np.floor(v).astype(np.int64), 0, H - 2)
+    fu, fv = u - u0, v - v0
+    z = np.stack([depth[v0, u0], depth[v0, u0 + 1], depth[v0 + 1, u0], depth[v0 + 1, u0 + 1]], 1)
+    ok = (z > 0).all(1)
+    zmax, zmin = z.max(1), np.where(ok, z.min(1), 1)
+    ok &= zmax <= ratio * zmin
+    inv = np.where(z > 0, 1.0 / np.where(z > 0, z, 1), 0)
+    w = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], 1)
+    return (inv * w).sum(1), ok
+
+
+class SparseTarget:
+    """Local planar fits of inverse depth around the valid pixels of a sparse depth map.
+
+    At a query point the valid pixels of a (2 rx + 1) x (2 ry + 1) window around its nearest pixel are fitted
+    with an affine function of (u, v) by least squares, which is exact for a planar surface (inverse depth is
+    affine in the image for a plane), and the fit is evaluated at the sub-pixel query position. Window sums
+    come from box filters, so a frame costs a few image-sized filters. A fit is refused where fewer than 6
+    pixels support it, where they do not span both image directions (one scan line), or where its RMS residual
+    exceeds ``fit_rel`` of the value (the window straddles a depth step).
+    """
+
+    MIN_SUPPORT = 6
+
+    def __init__(self, depth, fit_rel: float):
+        H, W = depth.shape
+        self.shape = (H, W)
+        self.rx, self.ry = max(2, int(np.ceil(0.012 * W))), max(3, int(np.ceil(0.04 * H)))
+        self.fit_rel = fit_rel
+        m = (depth > 0).astype(np.float64)
+        inv = np.where(depth > 0, 1.0 / np.where(depth > 0, depth, 1.0), 0.0)
+        v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+        u, v = u - W / 2, v - H / 2  # centred coordinates keep the sums well conditioned
+        k = (2 * self.rx + 1, 2 * self.ry + 1)
+        terms = (m, m * u, m * v, m * u * u, m * u * v, m * v * v, m * inv, m * inv * u, m * inv * v, m * inv * inv)
+        self.sums = np.stack([cv2.boxFilter(t, cv2.CV_64F, k, normalize=False,
+                                            borderType=cv2.BORDER_CONSTANT) for t in terms], -1)
+        self.W, self.H = W, H
+
+    def interpolate(self, u, v):
+        """Inverse depth at points (N,) and whether it is usable."""
+        pu = np.clip(np.rint(u).astype(np.int64), 0, self.W - 1)
+        pv = np.clip(np.rint(v).astype(np.int64), 0, self.H - 1)
+        S = self.sums[pv, pu]                                   # (N, 10)
+        n, su, sv, suu, suv, svv, si, siu, siv, sii = S.T
+        uc, vc = u - self.W / 2, v - self.H / 2
+        # normal equations of i ~ a + b (u - uc) + c (v - vc) over the window
+        du, dv = su - n * uc, sv - n * vc
+        duu = suu - 2 * uc * su + n * uc * uc
+        duv = suv - uc * sv - vc * su + n * uc * vc
+        dvv = svv - 2 * vc * sv + n * vc * vc
+        A = np.stack([np.stack([n, du, dv], -1), np.stack([du, duu, duv], -1), np.stack([dv, duv, dvv], -1)], -2)
+        b = np.stack([si, siu - uc * si, siv - vc * si], -1)
+        ok = n >= self.MIN_SUPPORT
+        # both directions must be spanned: the smaller eigenvalue of the centred second moments
+        cuu, cuv, cvv = duu - du * du / np.maximum(n, 1), duv - du * dv / np.maximum(n, 1), dvv - dv * dv / np.maximum(n, 1)
+        tr, det = cuu + cvv, cuu * cvv - cuv * cuv
+        lam = tr / 2 - np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+        ok &= lam / np.maximum(n, 1) >= 0.5
+        A[~ok] = np.eye(3)
+        beta = np.linalg.solve(A, b[..., None])[..., 0]
+        value = beta[:, 0]
+        rss = sii - 2 * (beta * b).sum(1) + np.einsum("ni,nij,nj->n", beta, A, beta)
+        rms = np.sqrt(np.maximum(rss, 0) / np.maximum(n, 1))
+        ok &= (value > 0) & (rms <= self.fit_rel * np.abs(value))
+        return np.where(ok, value, 0.0), ok
+
+
+def warp_residuals(depth_prev, K_prev, depth_cur, K_cur, rel, kind: str, th, target=None):
+    """Relative residuals (N,) of frame t-1's points warped into frame t, and the co-visible point count.
+
+    Args:
+        depth_prev, depth_cur: (H, W) float32 metres, 0 = unknown.
+        K_prev, K_cur: (3, 3) intrinsics. rel: (4, 4) T_cam_t <- cam_t-1.
+        kind: 'lidar' (sparse) or 'dense'. target: an optional prebuilt :class:`SparseTarget` of depth_cur.
+    Returns:
+        residuals float64 (N,) over the co-visible points.
+    """
+    H, W = depth_cur.shape
+    v, u = np.nonzero(depth_prev > 0)
+    if kind == "dense" and u.size > 40000:  # a regular subsample keeps dense frames cheap; the median is stable
+        step = int(np.ceil(u.size / 40000))
+        u, v = u[::step], v[::step]
+    z = depth_prev[v, u].astype(np.float64)
+    K = np.asarray(K_prev, dtype=np.float64)
+    x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    P = np.stack([x, y, z], 1) @ rel[:3, :3].T + rel[:3, 3]
+    front = P[:, 2] > 0.1
+    P = P[front]
+    Kc = np.asarray(K_cur, dtype=np.float64)
+    uu = Kc[0, 0] * P[:, 0] / P[:, 2] + Kc[0, 1] * P[:, 1] / P[:, 2] + Kc[0, 2]
+    vv = Kc[1, 1] * P[:, 1] / P[:, 2] + Kc[1, 2]
+    inside = (uu >= 0) & (uu <= W - 1) & (vv >= 0) & (vv <= H - 1)
+    uu, vv, zw = uu[inside], vv[inside], P[inside, 2]
+    if kind == "dense":
+        inv, ok = _bilinear_inverse_depth(depth_cur, uu, vv, th.warp_edge_ratio)
+    else:
+        if target is None:
+            target = SparseTarget(depth_cur, th.warp_fit_rel)
+        inv, ok = target.interpolate(uu, vv)
+    ok &= inv > 0
+    zt = 1.0 / inv[ok]
+    return np.abs(zw[ok] - zt) / zt
