@@ -30,6 +30,7 @@ BUILTIN = {
     "synth": "synth:synth",
     "manifest": "manifest:manifest",
     "mix": "mix:mix",
+    "validate": "validate:validate",
 }
 ENTRY_POINT_GROUP = "gwdata.commands"
 
