@@ -105,3 +105,19 @@ def test_readme_outputs_are_ignored_by_git():
     entries = {line.strip() for line in (REPO / ".gitignore").read_text().splitlines()}
     for folder in ("raw", "out", "runs", "demo_out", "bench_out"):
         assert f"/{folder}/" in entries or f"{folder}/" in entries, folder
+
+
+def test_descriptions_promise_only_commands_that_exist():
+    """The package description and `gwdata --help` may name a capability only once its command is registered."""
+    from click.testing import CliRunner
+
+    from gwdata.commands import cli
+    registered = set(cli.list_commands(None))
+    description = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["description"].lower()
+    group_help = " ".join(CliRunner().invoke(cli, ["--help"]).output.split("Options:")[0].lower().split())
+    for command, stems in {"train": ("train on", "training core", "trains "), "evaluate": ("evaluat",),
+                           "validate": ("validat",), "demo": ("demo",)}.items():
+        if command in registered:
+            continue
+        for where, text in (("pyproject description", description), ("gwdata --help", group_help)):
+            assert not any(s in text for s in stems), f"{where} promises `{command}`, which is not a command yet"
