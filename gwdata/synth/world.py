@@ -203,7 +203,7 @@ class _Route:
     DT = 1e-3
     DS = 1e-2
 
-    def __init__(self, duration_s: float):
+    def __init__(self, duration_s: float, start_xy=START_XY):
         D = float(duration_s)
         if not D > 0:
             raise ValueError("duration_s must be positive")
@@ -236,8 +236,8 @@ class _Route:
         k = self.kappa.value(s)
         th = START_YAW + _cumtrapz(k, self.DS, -m0)
         c, sn = np.cos(th), np.sin(th)
-        x = START_XY[0] + _cumtrapz(c, self.DS, -m0)
-        y = START_XY[1] + _cumtrapz(sn, self.DS, -m0)
+        x = start_xy[0] + _cumtrapz(c, self.DS, -m0)
+        y = start_xy[1] + _cumtrapz(sn, self.DS, -m0)
         self.s_range = (float(s[0]), float(s[-1]))
         self.path = CubicHermiteSpline(s, np.stack([x, y, th], 1), np.stack([c, sn, k], 1))
         # polyline every 0.5 m for nearest-point queries (chord error < 1 mm at kappa 0.03)
@@ -382,9 +382,12 @@ class RoadField:
         return v[:, 0] + self.s_offset, v[:, 1], inside & (v[:, 2] > 0.999)
 
 
+UTM_START_XY = (4_000_412.0, 1_187.0)  # nuPlan-like map coordinates: float32 steps are 0.25-0.5 m here
+
+
 @lru_cache(maxsize=4)
-def _route(duration_s: float) -> _Route:
-    return _Route(duration_s)
+def _route(duration_s: float, start_xy=START_XY) -> _Route:
+    return _Route(duration_s, tuple(float(v) for v in start_xy))
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -516,7 +519,9 @@ class World:
 
     ``World(seed=0, duration_s=40.0)``: same seed (and duration) -> identical everything. Times are seconds since
     the world start; queries are valid on [-5, duration_s + 5]. The ego route (speed profile, path) depends only
-    on the duration; the seed changes buildings, props, colours, textures and agent sizes.
+    on the duration; the seed changes buildings, props, colours, textures and agent sizes. ``start_xy`` moves
+    the whole world (the ego's position at t = 0): :data:`UTM_START_XY` puts it at nuPlan-like coordinates
+    (~4e6 m), where a world pose rounded through float32 is off by up to 0.25 m.
     """
 
     ego_length = 4.6
@@ -528,10 +533,10 @@ class World:
     roll_amplitude = math.radians(0.35)
     pitch_amplitude = math.radians(0.30)
 
-    def __init__(self, seed: int = 0, duration_s: float = 40.0):
+    def __init__(self, seed: int = 0, duration_s: float = 40.0, start_xy=START_XY):
         self.seed = int(seed)
         self.duration_s = float(duration_s)
-        self._route = _route(self.duration_s)
+        self._route = _route(self.duration_s, tuple(float(v) for v in start_xy))
         rng = np.random.default_rng([self.seed, 0x60DA7A])
         self.static_boxes = _build_statics(self._route, rng)
         self._agent_size = {tr.track_id: tuple(float(x) * rng.uniform(0.96, 1.04) for x in tr.size)
