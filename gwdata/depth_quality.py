@@ -22,7 +22,7 @@ import numpy as np
 
 MIN_KEPT_SHARE = 0.02    # fewer kept samples than this share of those in view: the depth is (nearly) empty
 SUSPICIOUS_SHARE = 0.05  # stored maps with more valid pixels than this share are never flagged
-MAX_SAMPLES = 65536      # samples used for the share and the median (a strided subset of larger sources)
+MAX_SAMPLES = 4096       # samples used for the share and the median (a strided subset: ~1/10 of a projection)
 
 
 @dataclass
