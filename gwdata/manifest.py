@@ -364,8 +364,10 @@ def _check_paths(m: dict, path: Path) -> None:
         raise GwdataError("manifest 'shards' must be a list and 'index' a mapping", path)
     inside(folder, m["index"].get("path"), path, "index path")
     within = _shard_folders(path, m) if m.get("merged_from") else None
-    for s in m["shards"]:
-        inside(folder, s.get("path") if isinstance(s, dict) else s, path, "shard path", within=within)
+    for i, s in enumerate(m["shards"]):
+        if not isinstance(s, dict) or not {"path", "clips", "bytes", "sha256"} <= s.keys():
+            raise GwdataError(f"manifest shard entry {i} is not a mapping with path, clips, bytes and sha256", path)
+        inside(folder, s["path"], path, "shard path", within=within)
 
 
 def _check_index_shards(manifest: dict, table: pa.Table, where) -> None:

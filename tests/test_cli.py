@@ -159,3 +159,20 @@ def test_split_and_cameras_help_name_each_sources_default():
     assert "every scene of the --version" in _option_help("nuscenes", "split")
     assert "default: all" in _option_help("paralleldomain", "split")
     assert "every batch" in _option_help("realdrivesim", "split")
+
+
+def test_hand_edited_manifests_are_user_errors_not_bugs(tmp_path):
+    import json
+    write_toy_dataset(tmp_path, n_clips=2)
+    mf = tmp_path / "manifest.json"
+    doc = json.loads(mf.read_text())
+    for k in ("totals", "converter", "options_hash"):  # informative fields: inspect still works
+        doc.pop(k)
+    mf.write_text(json.dumps(doc))
+    r = CliRunner().invoke(cli, ["inspect", str(tmp_path)])
+    assert r.exit_code == 0 and "toy / train: 2 clips" in r.output, r.output
+    del doc["shards"][0]["sha256"]
+    mf.write_text(json.dumps(doc))
+    for args in (["inspect", str(tmp_path)], ["manifest", "verify", str(tmp_path)]):
+        r = CliRunner().invoke(cli, args)
+        assert r.exit_code == 2 and "shard entry 0" in r.stderr and len(r.stderr.strip().splitlines()) == 1

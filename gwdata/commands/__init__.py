@@ -70,9 +70,9 @@ class _Group(click.Group):
 EXIT_USER, EXIT_BUG = 2, 3
 
 # OSErrors that come from the user's files or machine, not from the code: the file's name and the reason suffice.
-# (EEXIST, EXDEV, EBADF and the like are left out: gwdata handles existing files and renames itself.)
+# (EXDEV, EBADF, EINVAL and the like are left out: they come from how gwdata uses the file system.)
 _USER_ERRNOS = {getattr(errno, n) for n in ("ENOENT", "EACCES", "EPERM", "ENOSPC", "EDQUOT", "EROFS", "EISDIR",
-                                            "ENOTDIR", "ENAMETOOLONG", "EIO") if hasattr(errno, n)}
+                                            "ENOTDIR", "EEXIST", "ENAMETOOLONG", "EIO") if hasattr(errno, n)}
 
 
 def _classify(e: Exception) -> tuple:

@@ -90,9 +90,13 @@ def inspect(path, clip_index, world_size, batch_size):
         raise click.UsageError("--world-size and --batch-size apply to mix manifests only")
     ds = gwdata.open_dataset(path)
     m = ds.manifest
-    click.echo(f"{m['source']} / {m['split']}: {m['totals']['clips']} clips in {m['totals']['shards']} shards, "
-               f"{m['totals']['bytes'] / 1e6:.1f} MB, {m['totals']['scenes']} scenes")
-    click.echo(f"converter {m['converter']['name']} {m['converter']['version']}, options {m['options_hash']}")
+    # totals and converter are informative: a hand-made or older manifest without them still inspects
+    t = m.get("totals") if isinstance(m.get("totals"), dict) else {}
+    conv = m.get("converter") if isinstance(m.get("converter"), dict) else {}
+    size = f"{t['bytes'] / 1e6:.1f} MB" if isinstance(t.get("bytes"), (int, float)) else "? MB"
+    click.echo(f"{m['source']} / {m['split']}: {t.get('clips', len(ds))} clips in {t.get('shards', len(m['shards']))} "
+               f"shards, {size}, {t.get('scenes', '?')} scenes")
+    click.echo(f"converter {conv.get('name', '?')} {conv.get('version', '?')}, options {m.get('options_hash', '?')}")
     click.echo("format: " + json.dumps(m["clip_format"], sort_keys=True))
     if m.get("failed_scenes"):
         click.echo(f"failed scenes: {len(m['failed_scenes'])} (see failures.jsonl)")
