@@ -161,8 +161,10 @@ class StreamAssembler:
     After iterating :meth:`clips`, ``skipped`` counts clip-level skip reasons and ``examples`` holds one example
     message per reason; ``future_unavailable`` counts clips written with some future frame unavailable.
 
-    ``frame_records`` lists the frames noted bad by :meth:`note_frame` (a source file of the frame missing or
-    unreadable: kind ``frame``; a quality check flagged an item unavailable: kind ``warning``), each a dict
+    ``frame_records`` lists the frames noted bad by :meth:`note_frame` (a source file of the frame exists but
+    cannot be read or decoded: kind ``frame``; a quality check flagged an item unavailable: kind ``warning``;
+    a file that is simply absent is no record, as partial distributions such as navtrain ship only some
+    blobs: the item is unavailable and the clip-skip counts say so), each a dict
     ``{kind, scene, camera, token, timestamp_us, file, reason, clips, flagged}`` where ``clips`` are the keys of
     the clips not written because the frame was one of their observed frames and ``flagged`` the keys of clips
     written with the frame flagged unavailable. Such a frame costs only the clips that use it.
@@ -246,7 +248,8 @@ class StreamAssembler:
             if f.image_path is None:
                 missing.append("no image")
             elif not os.path.exists(f.image_path):
-                raise BadInput("image file is missing", f.image_path)
+                # not an error: partial distributions (navtrain) ship only some blobs; the item is unavailable
+                missing.append(f"image {f.image_path} missing")
             else:
                 image = self.src.read_image(f.image_path)
                 self._native_hw(f, image)
@@ -304,7 +307,8 @@ class StreamAssembler:
         o = self.opts
         if f.depth_path is not None:
             if not os.path.exists(f.depth_path):
-                raise BadInput("depth file is missing", f.depth_path)
+                missing.append(f"depth {f.depth_path} missing")
+                return None
             raw = np.asarray(self.src.read_depth(f.depth_path), dtype=np.float32)
             if raw.shape != tuple(native_hw):
                 raise BadInput(f"depth is {raw.shape[1]}x{raw.shape[0]}, image is {native_hw[1]}x{native_hw[0]}",
@@ -321,7 +325,8 @@ class StreamAssembler:
         T_world_cam = None if f.T_world_ego is None else f.T_world_ego @ f.T_ego_cam
         for ref in f.lidar:
             if not os.path.exists(ref.path):
-                raise BadInput("point cloud file is missing", ref.path)
+                missing.append(f"point cloud {ref.path} missing")
+                return None
             # sources reject NaN poses; this guard keeps a bad one from silently emptying a depth map
             if any(T is not None and not np.all(np.isfinite(T)) for T in (ref.T_world_ego, f.T_world_ego)):
                 missing.append(f"point cloud {ref.path}: ego pose not finite")

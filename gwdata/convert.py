@@ -28,6 +28,7 @@ import os
 import re
 import shutil
 import signal
+import sys
 import time
 import traceback
 from collections import Counter
@@ -114,6 +115,8 @@ def _worker_init():
     except (OSError, AttributeError):
         pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # the parent's terminate(): unwind (atomic writers delete their temp files), then exit without a traceback
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
 
 
 def _one_line(e: BaseException) -> str:

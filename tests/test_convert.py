@@ -347,3 +347,63 @@ def test_size_options_exclude_each_other_and_default_to_518x294():
     assert ClipOptions().output_size == (518, 294)  # every source's default: they mix without reconverting
     assert ClipOptions(width=112).output_size == (112, 56)
     assert ClipOptions(native_aspect=True).output_size is None
+
+
+def test_ctrl_c_prints_one_line_exits_130_and_leaves_no_worker(raw, tmp_path):
+    out = tmp_path / "out"
+    env = dict(os.environ, TOY_SCENE_DELAY_S="1.5")
+    p = subprocess.Popen(_cli(raw, out, "--workers", "2"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=env, start_new_session=True)
+    done = out / ".gwdata" / "done"
+    _wait_for(lambda: p.poll() is not None or (done.exists() and any(done.iterdir())))
+    assert p.poll() is None  # 4 scenes at >= 1.5 s each on 2 workers: still running
+    os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130
+    assert stderr.strip() == "interrupted: rerun the same command to resume"
+    assert "Traceback" not in stdout + stderr and "KeyboardInterrupt" not in stdout + stderr
+    time.sleep(0.2)
+    with pytest.raises(ProcessLookupError):  # no worker of that process group outlived the interrupt
+        os.killpg(p.pid, 0)
+    assert not (out / "manifest.json").exists()
+    r = subprocess.run(_cli(raw, out, "--workers", "2"), capture_output=True, text=True)
+    assert r.returncode == 0 and "already done" in r.stdout and not list(out.rglob("*.tmp-*"))
+
+
+def test_out_and_root_may_not_hold_each_other(raw, tmp_path):
+    root = _copy_raw(raw, tmp_path / "raw")
+    for out, what in ((root, "is the --root folder itself"), (root / "converted", "--out lies inside --root"),
+                      (tmp_path, "--root lies inside --out")):
+        with pytest.raises(GwdataError, match=what):
+            convert("toy", str(root), out, OPTS, {"split": None}, workers=1, progress=False)
+    r = subprocess.run(_cli(root, root / "x"), capture_output=True, text=True)
+    assert r.returncode == 2 and "--out lies inside --root" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_another_job_in_out_says_what_overwrite_deletes(raw, tmp_path):
+    out = tmp_path / "o"
+    convert("toy", str(raw), out, OPTS, {"split": None}, workers=1, progress=False)
+    with pytest.raises(GwdataError) as e:
+        convert("toy", str(raw), out, OPTS, {"split": None}, partition="0/2", workers=1, progress=False)
+    msg = str(e.value)
+    assert "already holds a conversion of toy/all, all scenes" in msg and "\n" not in msg
+    assert "--overwrite would delete its 15 clips in 3 shards" in msg and "the 4 finished scenes" in msg
+
+
+def test_stale_temps_only_the_projects_own(raw, tmp_path):
+    from gwdata.atomic import remove_stale_temps
+
+    out = tmp_path / "o"
+    dead = 2 ** 22 + 12345  # above the kernel's default pid_max: never a live process
+    (out / "shards").mkdir(parents=True)
+    (out / "mine").mkdir()
+    ours = [out / f"manifest.json.tmp-{dead}", out / "shards" / f"toy-train-scene-0-000000.tar.tmp-{dead}"]
+    theirs = [out / "mine" / f"data.tar.tmp-{dead}",     # not a folder the runner writes
+              out / f"notes.txt.tmp-{dead}",             # not a name the runner writes
+              out / "shards" / "x.tar.tmp-abc",          # not a pid suffix
+              out / "shards" / f"y.tar.tmp-{os.getppid()}"]  # its writer is alive
+    for f in ours + theirs:
+        f.write_bytes(b"x")
+    convert("toy", str(raw), out, OPTS, {"split": None}, workers=1, progress=False)
+    assert not any(f.exists() for f in ours) and all(f.exists() for f in theirs)
+    assert remove_stale_temps(out / "mine", ["*.tar"]) == [out / "mine" / f"data.tar.tmp-{dead}"]

@@ -444,7 +444,7 @@ def test_bad_input_scenes_are_isolated(raw, tmp_path):
     # scene-0001: one observed keyframe image missing -> its clips are skipped, the scene's other clips convert
     missing = bad / rows[sc["scene-0001"]["samples"][2]["data"]["CAM_FRONT"]]["filename"]
     missing.unlink()
-    # scene-0161: a truncated LiDAR keyframe -> the scene is an error naming the file
+    # scene-0161: a truncated LiDAR keyframe -> a frame record naming the file; only clips observing it are lost
     lid = bad / rows[sc["scene-0161"]["samples"][1]["data"]["LIDAR_TOP"]]["filename"]
     lid.write_bytes(lid.read_bytes()[:-13])
     # scene-0003: a sample_data row pointing to a calibrated_sensor that does not exist
@@ -453,25 +453,29 @@ def test_bad_input_scenes_are_isolated(raw, tmp_path):
     def point_nowhere(rs):
         next(r for r in rs if r["token"] == dangling)["calibrated_sensor_token"] = "deadbeef" * 4
     _rewrite(bad / VERSION / "sample_data.json", point_nowhere)
-    # scene-0004: a truncated camera JPEG
+    # scene-0004: a truncated camera JPEG (a frame record too)
     jpg = bad / rows[sc["scene-0004"]["samples"][0]["data"]["CAM_FRONT"]]["filename"]
     jpg.write_bytes(jpg.read_bytes()[:-500])
 
     out = tmp_path / "bad_out"
     summary = convert("nuscenes", str(bad), out, OPTS_NATIVE, dict(SRC_OPTS), workers=2, progress=False)
-    fails = {x["scene"]: x for x in map(json.loads, (out / "failures.jsonl").read_text().splitlines())}
-    assert set(fails) == {"scene-0161", "scene-0003", "scene-0004", "scene-0002"}
-    assert fails["scene-0161"]["kind"] == "error" and str(lid) in fails["scene-0161"]["error"] \
-        and "truncated" in fails["scene-0161"]["error"]
+    lines = [json.loads(x) for x in (out / "failures.jsonl").read_text().splitlines()]
+    fails = {x["scene"]: x for x in lines if x["kind"] in ("error", "skip")}
+    frames = {x["scene"]: x for x in lines if x["kind"] == "frame"}
+    assert set(frames) == {"scene-0161", "scene-0004"}  # a missing file is no failure: flagged or skipped
+    # scene-0004's only clip observes the truncated frame: no clip is left, so the scene is a skip as well
+    assert set(fails) == {"scene-0003", "scene-0002", "scene-0004"} and fails["scene-0004"]["kind"] == "skip"
+    assert frames["scene-0161"]["file"] == str(lid) and "truncated" in frames["scene-0161"]["reason"] \
+        and frames["scene-0161"]["clips"]
     assert fails["scene-0003"]["kind"] == "error" and "calibrated_sensor" in fails["scene-0003"]["error"] \
         and dangling in fails["scene-0003"]["error"] and "sample_data.json" in fails["scene-0003"]["error"]
-    assert fails["scene-0004"]["kind"] == "error" and str(jpg) in fails["scene-0004"]["error"]
+    assert frames["scene-0004"]["file"] == str(jpg) and frames["scene-0004"]["clips"]
     assert fails["scene-0002"]["kind"] == "skip" and "a clip needs 4" in fails["scene-0002"]["error"]
     done = json.loads((out / ".gwdata" / "done" / "scene-0001.json").read_text())
     assert done["status"] == "done" and done["clips"] == 12 - 4 + 1 - 2  # clips observing frame 2 are skipped
     assert str(missing) in done["skip_examples"]["observed frame lacks sensor data"]
-    metas = load_clips(out, fields=["meta"])
-    assert len(metas) == done["clips"] and summary.failed == 3
+    metas = [c for c in load_clips(out, fields=["meta"]) if c["meta"]["scene"] == "scene-0001"]
+    assert len(metas) == done["clips"] and summary.failed == 1 and summary.frames_failed == 2
     flagged = [c for c in metas if not all(c["meta"]["available"]["image"])]
     assert len(flagged) == 1  # frame 2 as a future frame (clip 0): written, flagged unavailable
 

@@ -354,12 +354,13 @@ def test_navtrain_partial_blobs(converted):
         assert all(clip["meta"]["available"]["pose"])
         assert clip["meta"]["available"]["trajectory"] == (start + 3 + 8 < 12)
     # counted in the summary: 3 navtrain clips + 3 clips holding the missing future .pcd; skipped: navtrain
-    # starts 3 and 4, and the 3 clips whose observed frames hold the missing JPEG
+    # starts 3 and 4, the 3 clips whose observed frames hold the missing JPEG, and the clip observing the
+    # truncated .pcd of frame 0 (a frame record: the rest of that log converts)
     assert summary.future_unavailable == 3 + 3
-    assert summary.clip_skips["observed frame lacks sensor data"] == 2 + 3
+    assert summary.clip_skips["observed frame lacks sensor data"] == 2 + 3 + 1
     lines = "\n".join(summary.lines())
     assert "future frame unavailable (flagged in meta): 6" in lines
-    assert "5 x observed frame lacks sensor data" in lines
+    assert "6 x observed frame lacks sensor data" in lines
 
 
 def test_bad_inputs_fail_or_skip_per_log(converted, raw):
@@ -372,7 +373,7 @@ def test_bad_inputs_fail_or_skip_per_log(converted, raw):
     assert e["kind"] == "error" and "frame 5" in e["error"] and "'cams'" in e["error"]
     assert logs[BAD["nocams"]].pickle in e["error"]
     e = fails[BAD["truncpcd"]]
-    assert e["kind"] == "error" and "PCD is truncated" in e["error"] and ".pcd" in e["error"]
+    assert e["kind"] == "frame" and "PCD is truncated" in e["error"] and e["file"].endswith(".pcd")
     e = fails[BAD["missjpg"]]
     assert e["kind"] == "skip" and "image" in e["error"] and "missing" in e["error"]
     assert BAD["misspcd"] not in fails
@@ -380,7 +381,7 @@ def test_bad_inputs_fail_or_skip_per_log(converted, raw):
     assert len(got) == 3
     assert got[0]["meta"]["available"]["depth"] == [True] * 7 + [False]
     assert got[0]["meta"]["available"]["image"] == [True] * 8
-    assert summary.failed == 3 and summary.skipped == 1
+    assert summary.failed == 2 and summary.skipped == 1 and summary.frames_failed == 1
     assert {LOG_A, LOG_GAP, LOG_NAVTRAIN, BAD["misspcd"]} <= {c["meta"]["scene"] for c in clips}
 
 

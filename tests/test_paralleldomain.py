@@ -128,7 +128,7 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     out, summary = converted
     assert summary.scenes == 7
     by_scene = _by_scene(out)
-    assert sorted(by_scene) == [A, B, C, MISSING_DEPTH]
+    assert sorted(by_scene) == [A, B, C, MISSING_DEPTH, CORRUPT]  # a corrupt depth file costs only its clips
     # 10 Hz at 0.5 s steps: five interleaved chains (phases); A's 56 frames give chains of 12, 11, 11, 11, 11
     assert len(by_scene[A]) == 5 + 4 * 4 and len(by_scene[B]) == 1 and len(by_scene[C]) == 1
     fails = {f["scene"]: f for f in map(json.loads, open(os.path.join(out, "failures.jsonl")))}
@@ -137,6 +137,7 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     assert fails[NO_CAMERA]["error"].startswith(cal) and "no entry for camera yaw-0" in fails[NO_CAMERA]["error"]
     npz = os.path.join(root, CORRUPT, "depth", "yaw-0", "000000000000000005.npz")
     assert fails[CORRUPT]["error"].startswith(npz) and "corrupt" in fails[CORRUPT]["error"]
+    assert fails[CORRUPT]["kind"] == "frame" and fails[CORRUPT]["file"] == npz and fails[CORRUPT]["clips"]
     assert "scene_000009" in fails["scene_000009"]["error"] and "missing" in fails["scene_000009"]["error"]
     assert all(len(f["error"].splitlines()) == 1 for f in fails.values())
     # missing depth: frames flagged, observed ones skip their clips with the file named, the scene still converts

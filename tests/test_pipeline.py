@@ -1,5 +1,6 @@
-"""End to end as a user runs it: four native-format fixtures -> `gwdata convert` x4 at one common size ->
-`gwdata inspect` -> `gwdata mix --ratio 10:10:1:1` -> the training loader."""
+"""End to end as a user runs it (the README's workflow): four native-format fixtures -> `gwdata convert` x4 with
+the default options (only a smaller --width) -> `gwdata inspect` -> `gwdata mix --ratio 10:10:1:1` -> the
+training loader. The defaults give every source the same 16:9 size, so the mix needs no reconversion."""
 
 import json
 
@@ -13,7 +14,7 @@ from gwdata.synth.dgp_writer import write_paralleldomain, write_realdrivesim
 from gwdata.synth.nuscenes_writer import SceneSpec, write_nuscenes
 from gwdata.synth.openscene_writer import LogSpec, write_openscene
 
-SIZE = "112x56"  # one size for every source (16:9, 4:3 and 2:1 inputs are cropped about the principal point)
+WIDTH = "112"  # the default 16:9 height follows: 112x56 for 16:9, 4:3 and 2:1 inputs alike (518x294 at 518)
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +31,7 @@ def converted(tmp_path_factory, world):
     for source, folder in (("nuscenes", "nuscenes"), ("openscene", "openscene"), ("paralleldomain", "pd"),
                            ("realdrivesim", "rds")):
         r = runner.invoke(cli, ["convert", source, "--root", str(raw / folder), "--out", str(out / source),
-                                "--size", SIZE, "--workers", "1", "--no-progress"])
+                                "--width", WIDTH, "--workers", "1", "--no-progress"])
         assert r.exit_code == 0, (source, r.output)
         assert "manifest.json" in r.output
     return out
@@ -49,7 +50,7 @@ def test_every_source_converts_to_the_same_format(converted):
 
 def test_mix_and_load_a_mixed_batch(converted, tmp_path):
     mix_path = tmp_path / "stage1.mix.json"
-    r = CliRunner().invoke(cli, ["mix", "--ratio", "openscene=10,nuscenes=10,paralleldomain=1,realdrivesim=1",
+    r = CliRunner().invoke(cli, ["mix", "--ratio", "10:10:1:1",
                                  *(str(converted / s) for s in ("openscene", "nuscenes", "paralleldomain",
                                                                 "realdrivesim")),
                                  "--epoch-clips", "44", "--out", str(mix_path)])
@@ -64,4 +65,8 @@ def test_mix_and_load_a_mixed_batch(converted, tmp_path):
         sources = [m["source"] for m in b["meta"]]
         assert sources.count("openscene") == 10 and sources.count("nuscenes") == 10
         assert sources.count("paralleldomain") == 1 and sources.count("realdrivesim") == 1
-        assert np.isfinite(b["depth"].numpy()).all()
+        depth = b["depth"].numpy()
+        assert depth.max() <= 150.0 + 1 / 256  # the default --max-depth cap (storage itself reaches 256 m)
+        for k, m in enumerate(b["meta"]):  # depth exactly on the frames the meta calls available
+            has = (depth[k] > 0).reshape(depth.shape[1], -1).any(axis=1)
+            assert has.tolist() == list(m["available"]["depth"]), m["key"]

@@ -105,13 +105,14 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     root, info, cal_path, corrupt = raw
     out, _ = converted
     by_scene = _by_scene(out)
-    assert sorted(by_scene) == [POSED, NO_JSON, NO_POSE, TEN_HZ, MISSING_DEPTH]
+    assert sorted(by_scene) == [POSED, NO_JSON, NO_POSE, TEN_HZ, MISSING_DEPTH, CORRUPT]  # corrupt: a frame record
     assert len(by_scene[POSED]) == 13 and len(by_scene[NO_JSON]) == 13 and len(by_scene[NO_POSE]) == 1
     assert len(by_scene[TEN_HZ]) == 5  # 40 frames at 10 Hz, 0.5 s steps: one 8-frame clip per phase
     fails = {f["scene"]: f for f in map(json.loads, open(os.path.join(out, "failures.jsonl")))}
     assert set(fails) == {NO_CAMERA, CORRUPT}
     assert fails[NO_CAMERA]["error"] == f"{cal_path}: calibration has no CS_FRONT entry (has: HDL_32E, HDL_64E)"
     assert fails[CORRUPT]["error"].startswith(f"{corrupt}: depth npz is corrupt")
+    assert fails[CORRUPT]["kind"] == "frame" and fails[CORRUPT]["clips"]
     rec = json.load(open(os.path.join(out, ".gwdata", "done", f"{MISSING_DEPTH}.json")))
     lost = os.path.join(root, "depth", MISSING_DEPTH, "CS_FRONT", f"{info[POSED]['stems'][0]}.npz")
     assert rec["clip_skips"] == {"observed frame lacks sensor data": 1}

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import time
 from pathlib import Path
 
 import cv2
@@ -62,6 +64,8 @@ class ToySource(Source):
 
     @classmethod
     def load_scene(cls, task, options):
+        # tests that interrupt a run need scenes that take a while: TOY_SCENE_DELAY_S seconds each
+        time.sleep(float(os.environ.get("TOY_SCENE_DELAY_S", "0")))
         folder = Path(task.payload)
         try:
             meta = json.loads((folder / "frames.json").read_text())
