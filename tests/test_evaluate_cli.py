@@ -69,3 +69,22 @@ def test_evaluate_refuses_bad_input_in_one_line(tiny_run, tiny_mix, tmp_path):
                             "--out", str(tmp_path / "e")], obj={})
     assert r.exit_code == 2 and "no such dataset folder or mix manifest" in r.output
     assert len(r.output.strip().splitlines()) == 1
+
+
+def test_stage1_forward_on_one_dataset_folder(tiny_run, tiny_mix, tmp_path):
+    """Stage 1 feeds all 8 frames: video depth covers every frame's ground truth; no future depth or plan of the
+    model, while the baselines are still measured."""
+    from gwdata import open_dataset
+
+    out = tmp_path / "e1"
+    folder = tiny_mix.datasets["nuscenes"]
+    r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", str(tiny_run), "--data", str(folder), "--out", str(out),
+                                 "--clips", "1", "--stage", "1", "--no-progress"], obj={})
+    assert r.exit_code == 0, r.output
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["stage"] == "1" and doc["clips"] == {"nuscenes": 1}
+    res = doc["sources"]["nuscenes"]
+    gt = open_dataset(folder, fields=["meta", "depth"])[0]["depth"]
+    assert res["video_depth"]["model"]["metric"]["pixels"] == int((gt > 0).sum())
+    assert set(res["future_depth"]) == {"scene_blind_rows"}
+    assert "model" not in res.get("planning", {})

@@ -202,3 +202,10 @@ def test_mean_pool_leaves_nan_out():
     pool.add("m", {"a": np.array([1.0, np.nan, 3.0])})
     pool.add("m", {"a": np.array([5.0])})
     assert pool.result()["m"] == {"a": 3.0, "clips": 3}
+
+
+def test_clip_choice_is_evenly_spaced_and_deterministic():
+    from gwmodel.evaluate.runner import choose
+
+    assert choose(10, None) == list(range(10)) and choose(3, 5) == [0, 1, 2]
+    assert choose(13, 3) == [0, 6, 12] and choose(13, 1) == [0]
