@@ -34,6 +34,7 @@ Vectorised over (B, R) in float64 numpy; the torch entry point converts at its b
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -85,18 +86,34 @@ def boxes_overlap(ca, ha, la, wa, cb, hb, lb, wb) -> np.ndarray:
     half-extent of 0 makes a segment. Any NaN gives False.
     """
     ca, cb = np.asarray(ca, np.float64), np.asarray(cb, np.float64)
+    la, wa, lb, wb = (np.asarray(v, np.float64) for v in (la, wa, lb, wb))
+    ha, hb = np.asarray(ha, np.float64), np.asarray(hb, np.float64)
     d = cb - ca
-    dx, dy = d[..., 0], d[..., 1]
-    delta = np.asarray(hb, np.float64) - np.asarray(ha, np.float64)
+    shape = np.broadcast_shapes(d.shape[:-1], ha.shape, hb.shape, la.shape, wa.shape, lb.shape, wb.shape)
+    if shape == ():  # one pair: np.nonzero needs at least one axis
+        return boxes_overlap(ca[None], ha[None], la[None], wa[None], cb[None], hb[None], lb[None], wb[None])[0]
+    # most pairs are far apart: the bounding circles reject them before the 4-axis test
+    with np.errstate(invalid="ignore"):
+        near = np.broadcast_to((d ** 2).sum(-1) <= (np.hypot(la, wa) + np.hypot(lb, wb)) ** 2, shape)
+    out = np.zeros(shape, bool)
+    idx = np.nonzero(near)
+    if idx[0].size == 0:
+        return out
+
+    def take(x):
+        return np.broadcast_to(x, shape)[idx]
+
+    dx, dy = take(d[..., 0]), take(d[..., 1])
+    ha, hb, la, wa, lb, wb = (take(v) for v in (ha, hb, la, wa, lb, wb))
+    delta = hb - ha
     c, s = np.abs(np.cos(delta)), np.abs(np.sin(delta))
-    cos_a, sin_a = np.cos(ha), np.sin(ha)
-    cos_b, sin_b = np.cos(hb), np.sin(hb)
+    cos_a, sin_a, cos_b, sin_b = np.cos(ha), np.sin(ha), np.cos(hb), np.sin(hb)
     # centre offset in A's axes and in B's axes
     ax, ay = cos_a * dx + sin_a * dy, -sin_a * dx + cos_a * dy
     bx, by = cos_b * dx + sin_b * dy, -sin_b * dx + cos_b * dy
-    with np.errstate(invalid="ignore"):
-        return ((np.abs(ax) <= la + lb * c + wb * s) & (np.abs(ay) <= wa + lb * s + wb * c)
+    out[idx] = ((np.abs(ax) <= la + lb * c + wb * s) & (np.abs(ay) <= wa + lb * s + wb * c)
                 & (np.abs(bx) <= lb + la * c + wa * s) & (np.abs(by) <= wb + la * s + wa * c))
+    return out
 
 
 def relative_angle(origin_xy, heading, target_xy) -> np.ndarray:
@@ -113,6 +130,7 @@ def relative_angle(origin_xy, heading, target_xy) -> np.ndarray:
 # Kinematics: a C2 cubic spline through the 9 poses
 
 
+@functools.lru_cache(maxsize=16)
 def _spline_system(n: int, h: float, clamped: bool) -> np.ndarray:
     """Inverse of the (n+1)x(n+1) moment system of a cubic spline on n uniform segments of length h.
 
@@ -129,7 +147,9 @@ def _spline_system(n: int, h: float, clamped: bool) -> np.ndarray:
     for i in range(1, n):
         A[i, i - 1:i + 2] = (1.0, 4.0, 1.0)
     A[n, n - 2:n + 1] = (1.0, -2.0, 1.0)
-    return np.linalg.inv(A)
+    inv = np.linalg.inv(A)
+    inv.setflags(write=False)  # cached and shared
+    return inv
 
 
 def spline_derivatives(y, h: float, v0=None, samples_per_step: int = 5) -> np.ndarray:
@@ -258,23 +278,26 @@ def overlaps(poses, boxes, valid, origin_to_centre, shift=None) -> np.ndarray:
     return hit & valid[:, None]
 
 
-def no_at_fault_collision(poses, speeds, boxes, valid, origin_to_centre) -> tuple:
+def no_at_fault_collision(poses, speeds, boxes, valid, origin_to_centre, hit=None) -> tuple:
     """NC per proposal (B, R) in {0, 1} and the first at-fault time index (B, R) (-1 = none), see the module
-    docstring; ``speeds`` (B, R, T) ego speeds at the poses."""
+    docstring; ``speeds`` (B, R, T) ego speeds at the poses; ``hit`` (B, R, T, N): :func:`overlaps`, if known."""
     B, R, T, _ = poses.shape
-    hit = overlaps(poses, boxes, valid, origin_to_centre)  # (B, R, T, N)
-    c, hd = ego_boxes(poses, np.asarray(origin_to_centre, np.float64)[:, None, None])
-    # the front bumper: a segment across the box's front edge
-    front = c + (EGO_LENGTH / 2) * np.stack([np.cos(hd), np.sin(hd)], axis=-1)
-    b = boxes.astype(np.float64)[:, None]
-    bumper = boxes_overlap(front[..., None, :], hd[..., None], 0.0, EGO_WIDTH / 2,
-                           b[..., :2], b[..., 6], b[..., 3] / 2, b[..., 4] / 2)
-    track_speed = agent_speeds(boxes, valid)[:, None]  # (B, 1, T, N)
-    with np.errstate(invalid="ignore"):
-        track_stopped = track_speed <= TRACK_STOPPED_SPEED  # NaN (speed unknown) -> treated as moving
-        behind = relative_angle(poses[..., None, :2], poses[..., None, 2], b[..., :2]) > math.radians(BEHIND_DEG)
-    ego_stopped = (speeds <= EGO_STOPPED_SPEED)[..., None]
-    at_fault = ~ego_stopped & (track_stopped | (~behind & bumper))
+    if hit is None:
+        hit = overlaps(poses, boxes, valid, origin_to_centre)
+    at_fault = np.zeros_like(hit)
+    idx = np.nonzero(hit)
+    if idx[0].size:  # classify only the contacts
+        bi, ri, ti, ni = idx
+        pose, box = poses[bi, ri, ti], boxes[bi, ti, ni].astype(np.float64)
+        c, hd = ego_boxes(pose, np.asarray(origin_to_centre, np.float64)[bi])
+        # the front bumper: a segment across the box's front edge
+        front = c + (EGO_LENGTH / 2) * np.stack([np.cos(hd), np.sin(hd)], axis=-1)
+        bumper = boxes_overlap(front, hd, 0.0, EGO_WIDTH / 2, box[:, :2], box[:, 6], box[:, 3] / 2, box[:, 4] / 2)
+        with np.errstate(invalid="ignore"):
+            track_stopped = agent_speeds(boxes, valid)[bi, ti, ni] <= TRACK_STOPPED_SPEED  # NaN: moving
+            behind = relative_angle(pose[:, :2], pose[:, 2], box[:, :2]) > math.radians(BEHIND_DEG)
+        ego_stopped = speeds[bi, ri, ti] <= EGO_STOPPED_SPEED
+        at_fault[idx] = ~ego_stopped & (track_stopped | (~behind & bumper))
     ignored = np.zeros((B, R, boxes.shape[2]), bool)
     first = np.full((B, R), -1)
     for t in range(T):
@@ -285,9 +308,12 @@ def no_at_fault_collision(poses, speeds, boxes, valid, origin_to_centre) -> tupl
     return np.where(first >= 0, 0.0, 1.0), first
 
 
-def time_to_collision(poses, speeds, boxes, valid, origin_to_centre) -> np.ndarray:
-    """TTC-within-bound per proposal (B, R) in {0, 1}, see the module docstring."""
+def time_to_collision(poses, speeds, boxes, valid, origin_to_centre, hit=None) -> np.ndarray:
+    """TTC-within-bound per proposal (B, R) in {0, 1}, see the module docstring; ``hit``: :func:`overlaps`
+    (the zero push), if known."""
     B, R, T, _ = poses.shape
+    if hit is None:
+        hit = overlaps(poses, boxes, valid, origin_to_centre)
     ignored = np.zeros((B, R, boxes.shape[2]), bool)
     ttc = np.ones((B, R))
     moving = speeds >= TTC_STOPPED_SPEED
@@ -295,15 +321,22 @@ def time_to_collision(poses, speeds, boxes, valid, origin_to_centre) -> np.ndarr
         for k in TTC_OFFSETS:
             if t + k >= T:
                 continue
-            shift = (speeds[:, :, t] * k * STEP_S)[..., None]
-            hit = overlaps(poses[:, :, t:t + 1], boxes[:, t + k:t + k + 1], valid[:, t + k:t + k + 1],
-                           origin_to_centre, shift)[:, :, 0]  # (B, R, N)
-            hit &= ~ignored & moving[:, :, t, None]
+            if k == 0:
+                h = hit[:, :, t].copy()
+            else:
+                shift = (speeds[:, :, t] * k * STEP_S)[..., None]
+                h = overlaps(poses[:, :, t:t + 1], boxes[:, t + k:t + k + 1], valid[:, t + k:t + k + 1],
+                             origin_to_centre, shift)[:, :, 0]  # (B, R, N)
+            h &= ~ignored & moving[:, :, t, None]
+            bi, ri, ni = np.nonzero(h)
+            if bi.size == 0:
+                continue
+            pose = poses[bi, ri, t]
             with np.errstate(invalid="ignore"):
-                ahead = relative_angle(poses[:, :, t, None, :2], poses[:, :, t, None, 2],
-                                       boxes[:, None, t + k, :, :2].astype(np.float64)) < math.radians(AHEAD_DEG)
-            ttc = np.where((hit & ahead).any(-1), 0.0, ttc)
-            ignored |= hit & ~ahead
+                ahead = relative_angle(pose[:, :2], pose[:, 2], boxes[bi, t + k, ni, :2].astype(np.float64)) \
+                    < math.radians(AHEAD_DEG)
+            ttc[bi[ahead], ri[ahead]] = 0.0
+            ignored[bi[~ahead], ri[~ahead], ni[~ahead]] = True
     return ttc
 
 
@@ -385,8 +418,9 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
     kin = kinematics(poses)
     speeds = kin["speed"][..., kin["knot"]]  # (B, R, T+1)
     o2c = inputs["origin_to_centre"]
-    nc, _ = no_at_fault_collision(poses, speeds, boxes, valid, o2c)
-    ttc = time_to_collision(poses, speeds, boxes, valid, o2c)
+    hit = overlaps(poses, boxes, valid, o2c)  # (B, R, T+1, N)
+    nc, _ = no_at_fault_collision(poses, speeds, boxes, valid, o2c, hit)
+    ttc = time_to_collision(poses, speeds, boxes, valid, o2c, hit)
     comf = comfort(kin)
     dac = np.ones((B, R))
     expert = np.concatenate([np.zeros((B, 1, 2)), inputs["trajectory"][:, :, :2]], axis=1)  # (B, T+1, 2)
@@ -400,7 +434,7 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
     ep = np.where(np.isfinite(p_exp) & np.isfinite(p), ep, np.nan)
     wsum = sum(WEIGHTS.values())
     score = m * (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["comfort"] * comf) / wsum
-    collision = overlaps(poses, boxes, valid, o2c).any(axis=(-1, -2))
+    collision = hit.any(axis=(-1, -2))
     return {"score": score, "nc": nc, "dac": dac, "ep": ep, "ttc": ttc, "comfort": comf,
             "collision": collision, "progress": p}
 
