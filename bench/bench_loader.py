@@ -4,8 +4,9 @@
 Rows, all in one run over the same shards (page cache warm after the first read; say so when quoting):
 
 - ``raw read``: every shard file read sequentially in 4 MiB blocks (the disk / page-cache floor).
-- ``webdataset``: plain ``webdataset.WebDataset(shards, shardshuffle=False)`` iterated in order, each sample
-  decoded with ``gwdata.clip.decode_webdataset_sample`` (same fields as the loader), no batching.
+- ``webdataset``: plain ``webdataset.WebDataset(shards, shardshuffle=False)`` iterated in order, each sample (a
+  segment) expanded into its clips with ``gwdata.segment.expand_segment`` (same fields as the loader), no
+  batching.
 - ``MixDataset``: one epoch of the mix through ``ds.dataloader(num_workers=k)`` (random access through the
   per-clip index, exact mixture, resumable), collated into torch batches; also once without collation.
 
@@ -34,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gwdata import open_dataset  # noqa: E402
 from gwdata import clip as clipfmt  # noqa: E402
 from gwdata import mix as mixlib  # noqa: E402
+from gwdata.segment import expand_segment  # noqa: E402
 
 
 def build_toy(folder: Path, sizes, hw) -> list:
@@ -75,15 +77,15 @@ def bench_wds(shards, fields, frames, batch_size=None) -> tuple:
     n = nbytes = 0
     pending = []
     for sample in wds.WebDataset([str(s) for s in shards], shardshuffle=False, empty_check=False):
-        clip = clipfmt.decode_webdataset_sample(sample, fields=fields, frames=frames)
         nbytes += sum(len(v) for k, v in sample.items() if not k.startswith("__"))
-        n += 1
-        if batch_size:
-            pending.append(clip)
-            if len(pending) == batch_size:
-                mixlib.collate(pending)
-                pending = []
-        del clip
+        for clip in expand_segment(sample, fields=fields, frames=frames):
+            n += 1
+            if batch_size:
+                pending.append(clip)
+                if len(pending) == batch_size:
+                    mixlib.collate(pending)
+                    pending = []
+            del clip
     return time.perf_counter() - t, n, nbytes
 
 

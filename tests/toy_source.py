@@ -93,3 +93,51 @@ class ToySource(Source):
             return np.load(io.BytesIO(data), allow_pickle=False).astype(np.float64)
         except (OSError, ValueError, EOFError) as e:
             raise BadInput(f"point cloud cannot be read ({e})", path) from None
+
+
+def write_tiny_source(root, scenes: int, frames: int):
+    """A tiny toy dataset for memory benchmarks: ``scenes`` scenes of ``frames`` frames at 2 Hz, every frame
+    sharing one 32x18 image and one 64-point LiDAR file (so writing it costs nothing)."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    v, u = np.mgrid[0:18, 0:32]
+    img = (127 + 100 * np.sin(u[..., None] / 3.0 + v[..., None] / 2.0 + np.arange(3))).astype(np.uint8)
+    cv2.imwrite(str(root / "frame.png"), img)
+    ang = np.linspace(-0.6, 0.6, 64)
+    np.save(root / "lidar.npy", np.stack([10 * np.cos(ang), 10 * np.sin(ang), np.zeros(64) - 1.0], 1)
+            .astype(np.float32))
+    (root / "tiny.json").write_text(json.dumps({"scenes": scenes, "frames": frames}))
+
+
+@register
+class TinyToySource(Source):
+    """The memory-benchmark source of :func:`write_tiny_source`: ego driving straight at 5 m/s, no agents."""
+    info = SourceInfo(name="toy-tiny", version="1", ego_origin="rear_axle_ground", depth_kind="lidar",
+                      default_camera="CAM", cameras=("CAM",), description="the tiny memory-benchmark layout")
+
+    def list_scenes(self):
+        spec = json.loads((Path(self.root) / "tiny.json").read_text())
+        return [SceneTask(scene=f"tiny-{k:05d}", payload=(str(self.root), spec["frames"]))
+                for k in range(spec["scenes"])]
+
+    @classmethod
+    def load_scene(cls, task, options):
+        root, n = task.payload
+        K = np.array([[16.0, 0, 15.5], [0, 16.0, 8.5], [0, 0, 1]])
+        T_ego_cam = np.array([[0.0, 0, 1, 1.5], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]])
+        frames = []
+        for i in range(n):
+            T = np.eye(4)
+            T[0, 3] = 2.5 * i
+            frames.append(FrameRecord(
+                token=f"{task.scene}-{i:06d}", timestamp_us=500_000 * i, image_path=f"{root}/frame.png", K=K,
+                T_ego_cam=T_ego_cam, T_world_ego=T, image_hw=(18, 32),
+                lidar=[LidarRef(f"{root}/lidar.npy", np.eye(4), None)],
+                signals={"vx": 5.0, "vy": 0.0, "ax": 0.0, "ay": 0.0, "steering": 0.0, "yaw_rate": 0.0,
+                         "command": None},
+                agents=None))
+        return SceneData(scene=task.scene, streams={"CAM": frames}, split="train")
+
+    @classmethod
+    def read_points(cls, path):
+        return np.load(path, allow_pickle=False).astype(np.float64)
