@@ -9,17 +9,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from nuscenes.nuscenes import NuScenes  # a hard dependency: a missing devkit fails here, never skips
 
 import gwdata
 from gwdata import geometry
-from gwdata.assembly import ClipOptions
+from gwdata.assembly import SKIP_OBSERVED_MISSING, SKIP_SHORT_CHAIN, ClipOptions
 from gwdata.convert import convert
 from gwdata.errors import BadInput, GwdataError, SkipScene
 from gwdata.sources.nuscenes import NuScenesSource, interpolate_messages
 from gwdata.synth import PinholeCamera
+from gwdata.synth.world import nuscenes_cameras
 from gwdata.synth.nuscenes_writer import CAMERA_LEAD_US, STEERING_RATIO, SceneSpec, write_nuscenes
-
-pytest.importorskip("nuscenes")
+from tests.world_truth import cur_ego_truth, rel_pose_truth, rot_angle, trajectory_truth
 
 VERSION = "v1.0-mini"
 # scene-0001: 12 samples through a curve entry, CAN present, 1 LiDAR sweep between keyframes;
@@ -29,6 +30,8 @@ SCENES = [SceneSpec("scene-0001", 8.0, 12, lidar_sweeps=1), SceneSpec("scene-016
 GEOM = ["meta", "depth", "intrinsics", "T_ego_cam", "rel_pose", "T_cur_ego", "trajectory", "ego_status",
         "ego_status_valid", "agents"]
 OPTS_NATIVE = ClipOptions(n_obs=2, n_fut=2, native_res=True)
+CAMERAS = {c.name: c for c in nuscenes_cameras()}  # the rig the writer calibrates (truth)
+PX_TOL = 0.073  # devkit vs our projection, px: 2x the achieved 0.0366 px
 SRC_OPTS = {"split": None, "cameras": "CAM_FRONT", "version": VERSION, "can_bus": None, "lidar_sweeps": 0}
 
 
@@ -50,7 +53,6 @@ def native(raw, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def nusc(raw):
-    from nuscenes.nuscenes import NuScenes
     return NuScenes(VERSION, str(raw[0]), verbose=False)
 
 
@@ -131,7 +133,7 @@ def test_depth_matches_world_at_native_resolution(native, raw, world):
     print(f"\nnative depth vs world: {n} LiDAR pixels, median {med * 100:.2f} cm, p90 {p90 * 100:.2f} cm, "
           f"p99 {np.percentile(err, 99):.3f} m")
     assert n > 12 * 3000
-    assert med < 0.02 and p90 < 0.10
+    assert med < 0.0145 and p90 < 0.079  # achieved: median 0.74 cm, p90 4.00 cm
 
 
 def test_time_aware_chain_matters(raw, world):
@@ -151,7 +153,7 @@ def test_time_aware_chain_matters(raw, world):
         v, u = np.nonzero(d > 0)
         p90[name] = float(np.percentile(np.abs(d[v, u] - world.depth_at_pixels(cam, t, np.stack([u, v], 1))), 90))
     # (a flat ground shifted along itself looks the same, so the median hides the error: compare the tails)
-    assert p90["time_aware"] < 0.1 and p90["naive"] > 3 * p90["time_aware"], p90
+    assert p90["time_aware"] < 0.07 and p90["naive"] > 8 * p90["time_aware"], p90  # achieved: 3.5 cm, 16 x
 
 
 def _match_in_order(ours_uv, ours_d, dk_uv, dk_d, tol_px):
@@ -183,21 +185,21 @@ def test_devkit_projection_matches_our_chain(raw, nusc):
         z = p[:, 2]
         uv = (p @ f.K.T)[:, :2] / z[:, None]
         W, H = 1600, 900
-        margin = 0.25  # points this close to the devkit's strict borders may flip either way
+        margin = PX_TOL  # points this close to the devkit's strict borders may flip either way
         loose = (z > 1 - 1e-3) & (uv[:, 0] > 1 - margin) & (uv[:, 0] < W - 1 + margin) & \
                 (uv[:, 1] > 1 - margin) & (uv[:, 1] < H - 1 + margin)
         strict = (z > 1 + 1e-3) & (uv[:, 0] > 1 + margin) & (uv[:, 0] < W - 1 - margin) & \
                  (uv[:, 1] > 1 + margin) & (uv[:, 1] < H - 1 - margin)
         assert strict.sum() <= dk_pts.shape[1] <= loose.sum()
-        pairs = _match_in_order(uv[loose], z[loose], dk_pts[:2].T, dk_depth, 0.25)
-        assert len(pairs) == dk_pts.shape[1], "every devkit point has our counterpart within 0.25 px"
+        pairs = _match_in_order(uv[loose], z[loose], dk_pts[:2].T, dk_depth, PX_TOL)
+        assert len(pairs) == dk_pts.shape[1], f"every devkit point has our counterpart within {PX_TOL} px"
         ou, od = uv[loose][pairs[:, 0]], z[loose][pairs[:, 0]]
         worst_px = max(worst_px, float(np.abs(ou - dk_pts[:2].T[pairs[:, 1]]).max()))
         worst_rel = max(worst_rel, float(np.max(np.abs(od - dk_depth[pairs[:, 1]]) / od)))
         # every point both keep for sure is matched (no point of ours is silently lost)
         assert np.isin(np.nonzero(strict[loose])[0], pairs[:, 0]).all()
     print(f"\ndevkit vs float64 chain: max {worst_px:.4f} px, max relative depth {worst_rel:.2e}")
-    assert worst_px < 0.25 and worst_rel < 1e-3
+    assert worst_px < PX_TOL and worst_rel < 3.1e-5  # achieved: 0.0366 px, 1.56e-5 (the devkit's float32 chain)
 
 
 def test_devkit_projection_matches_our_stored_depth_maps(native, raw, nusc):
@@ -224,10 +226,10 @@ def test_devkit_projection_matches_our_stored_depth_maps(native, raw, nusc):
         np.minimum.at(nearest, pix, z)  # the devkit has no z-buffer: build one from its points
         has = np.isfinite(nearest).reshape(H, W)
         want = nearest.reshape(H, W)[has]
-        agree = np.abs(ours[has] - want) <= 1.0 / 512 + 1e-3 * want
+        agree = np.abs(ours[has] - want) <= 1.0 / 512 + 3.1e-5 * want  # 2x the devkit chain's relative error
         # equal up to 16-bit storage and the devkit's float32 chain, except where a point sits on a pixel edge
         # and the two roundings (0.04 px apart) pick different pixels
-        assert np.mean(agree) > 0.99
+        assert np.mean(agree) > 0.991  # achieved: at least 0.9955 per frame
         checked += int(has.sum())
     assert checked > len(clip["meta"]["frame_tokens"]) * 3000
 
@@ -237,49 +239,55 @@ def test_poses_and_trajectory_match_world(native, raw, world):
     _, info = raw
     clips = load_clips(out, "scene-0001")
     cam_times = [s["timestamp_us"] - CAMERA_LEAD_US["CAM_FRONT"] for s in info["scenes"]["scene-0001"]["samples"]]
+    T_ego_cam = CAMERAS["CAM_FRONT"].T_ego_cam
+    err = dict.fromkeys(("cur_t", "cur_r", "rel_t", "rel_r", "traj_xy", "traj_h"), 0.0)
     with_traj = 0
     for c in clips:
         m = c["meta"]
         t = [world_t(info, x) for x in m["timestamps_us"]]
         T_we = world.T_world_ego(np.array(t))
         cur = m["n_obs"] - 1
-        T_cur = geometry.invert_se3(T_we[cur]) @ T_we
-        np.testing.assert_allclose(c["T_cur_ego"][:, :3, 3], T_cur[:, :3, 3], atol=1e-4)
-        np.testing.assert_allclose(c["T_cur_ego"][:, :3, :3], T_cur[:, :3, :3], atol=1e-6)
-        T_wc = T_we @ c["T_ego_cam"]
-        rel = geometry.relative_poses(T_wc)
-        np.testing.assert_allclose(c["rel_pose"][:, :3, 3], rel[:, :3, 3], atol=1e-4)
-        np.testing.assert_allclose(c["rel_pose"][:, :3, :3], rel[:, :3, :3], atol=1e-6)
+        T_cur = cur_ego_truth(T_we, cur)
+        err["cur_t"] = max(err["cur_t"], np.abs(c["T_cur_ego"][:, :3, 3] - T_cur[:, :3, 3]).max())
+        err["cur_r"] = max(err["cur_r"], rot_angle(c["T_cur_ego"][:, :3, :3], T_cur[:, :3, :3]).max())
+        rel = rel_pose_truth(T_we @ T_ego_cam)
+        err["rel_t"] = max(err["rel_t"], np.abs(c["rel_pose"][:, :3, 3] - rel[:, :3, 3]).max())
+        err["rel_r"] = max(err["rel_r"], rot_angle(c["rel_pose"][:, :3, :3], rel[:, :3, :3]).max())
         k = cam_times.index(m["timestamps_us"][cur])
         if k + 8 < len(cam_times):
             with_traj += 1
             assert m["available"]["trajectory"]
-            fut = world.T_world_ego(np.array([world_t(info, x) for x in cam_times[k + 1:k + 9]]))
-            truth = geometry.trajectory_from_poses(fut, T_we[cur])
-            np.testing.assert_allclose(c["trajectory"][:, :2], truth[:, :2], atol=1e-4)
-            np.testing.assert_allclose(c["trajectory"][:, 2], truth[:, 2], atol=1e-6)
+            truth = trajectory_truth(world, t[cur], [world_t(info, x) for x in cam_times[k + 1:k + 9]])
+            err["traj_xy"] = max(err["traj_xy"], np.abs(c["trajectory"][:, :2] - truth[:, :2]).max())
+            err["traj_h"] = max(err["traj_h"], np.abs(c["trajectory"][:, 2] - truth[:, 2]).max())
         else:
             assert not m["available"]["trajectory"] and np.isnan(c["trajectory"]).all()
     assert with_traj >= 2
+    # achieved: translations 4.6e-13 m, rotations 7e-16 rad (round-off: floor 1e-14), trajectory 1.02e-6 m and
+    # 2.9e-8 rad (float32 storage)
+    assert err["cur_t"] < 9e-13 and err["cur_r"] < 1e-14 and err["rel_t"] < 9e-13 and err["rel_r"] < 1e-14
+    assert err["traj_xy"] < 2e-6 and err["traj_h"] < 5.8e-8
 
 
 def test_ego_status_from_can(native, raw, world):
     out, _ = native
     _, info = raw
     clips = load_clips(out, "scene-0001", fields=["meta", "trajectory", "ego_status", "ego_status_valid"])
-    n = 0
+    n, err = 0, np.zeros(6)
     for c in clips:
         m = c["meta"]
         st = world.ego_state(world_t(info, m["timestamps_us"][m["n_obs"] - 1]))
         es = c["ego_status"]
         assert c["ego_status_valid"][:6].all()
-        np.testing.assert_allclose(es[[0, 1, 2, 3, 5]], [st["vx"], st["vy"], st["ax"], st["ay"], st["yaw_rate"]],
-                                   atol=2e-3)
-        assert abs(es[4] - STEERING_RATIO * st["steering"]) < 2e-3  # steering-wheel angle as nuScenes records it
+        truth = [st["vx"], st["vy"], st["ax"], st["ay"], STEERING_RATIO * st["steering"], st["yaw_rate"]]
+        err = np.maximum(err, np.abs(es[:6] - truth))  # steering: the wheel angle, as nuScenes records it
         cmd = geometry.driving_command_from_trajectory(c["trajectory"] if m["available"]["trajectory"] else None)
         np.testing.assert_array_equal(es[6:], cmd)
         n += 1
     assert n >= 5
+    # achieved: vx, vy, ax exact (constant-speed stretch: floor 1e-6, float32 storage), ay 7.0e-5, steering 8.0e-6,
+    # yaw rate 7.4e-6 (CAN messages at 100 Hz interpolated to the camera time)
+    assert (err < [1e-6, 1e-6, 1e-6, 1.4e-4, 1.6e-5, 1.5e-5]).all(), err
     assert any(abs(c["ego_status"][5]) > 0.05 for c in clips)  # the scene has a curve: yaw rate is exercised
 
 
@@ -288,20 +296,17 @@ def test_scene_without_can_falls_back_to_pose_differences(native, raw, world):
     root, info = raw
     clips = load_clips(out, "scene-0161")
     assert clips
-    cam_times = np.array([s["timestamp_us"] - CAMERA_LEAD_US["CAM_FRONT"]
-                          for s in info["scenes"]["scene-0161"]["samples"]])
-    poses = world.T_world_ego((cam_times - info["time_origin_us"]) * 1e-6)
+    err = np.zeros(5)
     for c in clips:
         m = c["meta"]
         es, valid = c["ego_status"], c["ego_status_valid"]
         assert np.isnan(es[4]) and not valid[4], "steering must be unknown without CAN"
         assert valid[[0, 1, 2, 3, 5]].all() and m["available"]["ego_status"]
-        k = int(np.nonzero(cam_times == m["timestamps_us"][m["n_obs"] - 1])[0][0])
-        fd = geometry.ego_motion_from_poses(cam_times * 1e-6, poses, k)
-        np.testing.assert_allclose(es[[0, 1, 2, 3, 5]], [fd[x] for x in ("vx", "vy", "ax", "ay", "yaw_rate")],
-                                   atol=1e-4)
+        # finite differences of the 2 Hz keyframe poses against the World's exact motion
         st = world.ego_state(world_t(info, m["timestamps_us"][m["n_obs"] - 1]))
-        assert abs(es[0] - st["vx"]) < 0.05
+        err = np.maximum(err, np.abs(es[[0, 1, 2, 3, 5]] - [st[x] for x in ("vx", "vy", "ax", "ay", "yaw_rate")]))
+    # achieved (2 Hz keyframe differences): vx 5.4e-3, vy 1.0e-4, ax 2.2e-3, ay 4.0e-6, yaw rate 4.5e-16 (straight)
+    assert (err < [0.011, 2e-4, 4.3e-3, 8e-6, 1e-14]).all(), err
     done = json.loads((out / ".gwdata" / "done" / "scene-0161.json").read_text())
     assert any("no CAN pose data" in n for n in done["notes"])
 
@@ -314,14 +319,15 @@ def test_agents_match_world(native, raw, world):
     samples = info["scenes"]["scene-0001"]["samples"]
     cam_token_index = {s["data"]["CAM_FRONT"]: k for k, s in enumerate(samples)}
     checked = 0
+    err = np.zeros(3)
     for c in load_clips(out, "scene-0001", fields=["meta", "agents"]):
         m = c["meta"]
         a = c["agents"]
         assert m["available"]["agents"] and len(a["track_ids"]) > 0
         names = [inst[t] for t in a["track_ids"]]
         assert not any(n.startswith(("bin", "bollard")) for n in names), "props are not road users"
-        T_cur = world.T_world_ego(world_t(info, m["timestamps_us"][m["n_obs"] - 1]))
-        T_cur_world, yaw_cur = geometry.invert_se3(T_cur), geometry.yaw_of(T_cur)
+        t_cur = world_t(info, m["timestamps_us"][m["n_obs"] - 1])
+        T_cur_world, yaw_cur = np.linalg.inv(world.T_world_ego(t_cur)), world.ego_state(t_cur)["yaw"]
         k = cam_token_index[m["current_token"]]
         for slot in range(9):
             if k + slot >= len(samples):
@@ -333,11 +339,13 @@ def test_agents_match_world(native, raw, world):
                 if not a["valid"][slot, col]:
                     continue
                 x, box = truth[name], a["boxes"][slot, col]
-                np.testing.assert_allclose(box[:3], geometry.transform_points(T_cur_world, x.center), atol=1e-3)
-                np.testing.assert_allclose(box[3:6], x.size, atol=1e-5)  # (length, width, height)
-                assert abs(geometry.wrap_angle(box[6] - (x.yaw - yaw_cur))) < 1e-5
+                centre = T_cur_world[:3, :3] @ x.center + T_cur_world[:3, 3]
+                err = np.maximum(err, [np.abs(box[:3] - centre).max(),
+                                       np.abs(box[3:6] - x.size).max(),  # (length, width, height)
+                                       abs(np.angle(np.exp(1j * (box[6] - (x.yaw - yaw_cur)))))])
                 checked += 1
     assert checked > 50
+    assert err[0] < 3.8e-6 and err[1] < 4.6e-7 and err[2] < 2.4e-7  # achieved: 1.9e-6 m, 2.3e-7 m, 1.2e-7 rad
 
 
 # ------------------------------------------------------------------------------------------------ CLI, cameras
@@ -360,7 +368,7 @@ def test_cli_all_cameras_with_sweeps(raw, world, tmp_path):
         clips = load_clips(out, camera=cam)[:2]
         assert clips[0]["meta"]["image_hw"][1] == 518
         err, n = depth_errors(world, info, clips)
-        assert n > 1000 and np.median(err) < 0.05, (cam, np.median(err))
+        assert n > 1000 and np.median(err) < 0.042, (cam, np.median(err))  # achieved: 2.10 cm, 2.22 cm
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["options"]["source"]["lidar_sweeps"] == 1
     # every camera (CAM_BACK has another K and principal point) gets one output size: they share a batch
@@ -473,7 +481,9 @@ def test_bad_input_scenes_are_isolated(raw, tmp_path):
     assert fails["scene-0002"]["kind"] == "skip" and "a clip needs 4" in fails["scene-0002"]["error"]
     done = json.loads((out / ".gwdata" / "done" / "scene-0001.json").read_text())
     assert done["status"] == "done" and done["clips"] == 12 - 4 + 1 - 2  # clips observing frame 2 are skipped
-    assert str(missing) in done["skip_examples"]["observed frame lacks sensor data"]
+    assert str(missing) in done["skip_examples"][SKIP_OBSERVED_MISSING]
+    short = json.loads((out / ".gwdata" / "done" / "scene-0002.json").read_text())
+    assert short["status"] == "skipped" and short["clip_skips"] == {SKIP_SHORT_CHAIN: 1}
     metas = [c for c in load_clips(out, fields=["meta"]) if c["meta"]["scene"] == "scene-0001"]
     assert len(metas) == done["clips"] and summary.failed == 1 and summary.frames_failed == 2
     flagged = [c for c in metas if not all(c["meta"]["available"]["image"])]

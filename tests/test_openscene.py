@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from pyquaternion import Quaternion
 
 import gwdata
-from gwdata.assembly import ClipOptions
+from gwdata.assembly import SKIP_OBSERVED_MISSING, SKIP_SHORT_CHAIN, ClipOptions
 from gwdata.clip import EGO_STATUS_NAMES
 from gwdata.convert import convert
 from gwdata.errors import BadInput, GwdataError
@@ -22,10 +22,13 @@ from gwdata.sources import openscene as osrc
 from gwdata.sources import pcd, safe_pickle
 from gwdata.sources.base import SceneTask
 from gwdata.synth import PinholeCamera
+from gwdata.synth.world import openscene_cameras
 from gwdata.synth.openscene_writer import (T0_US, LogSpec, pcd_bytes, write_openscene,
                                            write_scene_filter)
+from tests.world_truth import cur_ego_truth, rel_pose_truth, rot_angle
 
 OPTS = ClipOptions(width=252)
+CAMERAS = {c.name: c for c in openscene_cameras()}  # the rig the writer calibrates (truth)
 LOG_A = "2021.05.12.22.00.38_veh-35_01008_01518"   # curve across heading +-pi, unknown command at frame 5
 LOG_GAP = "2021.06.07.12.54.00_veh-35_01843_02314"  # frame 9 dropped (a 1 s hole)
 LOG_NAVTRAIN = "2021.06.09.17.23.18_veh-38_00773_01140"  # blobs only for frames 0-5
@@ -124,7 +127,7 @@ def test_fixture_images_are_distorted(raw, world):
     pinhole, _ = world.render(PinholeCamera("p", cam.K, cam.width, cam.height, cam.T_ego_cam), log.times_s[0])
     err_d = np.abs(img.astype(float) - distorted).mean()
     err_p = np.abs(img.astype(float) - pinhole).mean()
-    assert err_d < 4.0 and err_p > 2 * err_d
+    assert err_d < 4.0 and err_p > 3 * err_d  # achieved: 2.07 grey levels, 5.98 x
 
 
 # ------------------------------------------------------------------------------------------ readers
@@ -202,8 +205,8 @@ def test_depth_matches_world(converted, world):
         with np.errstate(invalid="ignore"):
             rel = np.abs(d[m] - truth[m]) / truth[m]
         rel = np.where(np.isfinite(rel), rel, 1.0)  # a point on an edge pixel whose centre sees the sky
-        assert np.median(rel) < 0.01
-        assert np.mean(rel < 0.05) > 0.95
+        assert np.median(rel) < 0.0055  # achieved: at most 0.0028 over the three frames
+        assert np.mean(rel >= 0.05) < 0.027  # achieved: at most 0.0134
 
 
 def test_images_are_undistorted_pinhole(converted, raw, world):
@@ -221,9 +224,9 @@ def test_images_are_undistorted_pinhole(converted, raw, world):
     src = logs[LOG_A].frames[f]["cams"]["CAM_F0"]
     img = osrc.OpenSceneSource.read_image(root / "sensor_blobs" / "mini" / src["data_path"])
     plan = imaging.plan_output(src["cam_intrinsic"], img.shape[:2], width=OPTS.width)
-    np.testing.assert_allclose(plan.K_out, clip["intrinsics"][f], atol=1e-4)
     control = np.abs(imaging.resample_image(img, plan).astype(float) - truth).mean()
-    assert err < 8.0 and control > 1.5 * err
+    assert np.abs(plan.K_out - clip["intrinsics"][f]).max() < 1.1e-5  # achieved 5.4e-6 (float32 storage)
+    assert err < 8.0 and control > 1.5 * err  # achieved: 5.64 grey levels, control 2.18 x that
 
 
 def _navsim_relative(origin, poses):
@@ -249,15 +252,17 @@ def test_trajectory_matches_navsim(converted, raw):
     with_traj = [c for c in _clips_of(clips, LOG_A) if c["meta"]["available"]["trajectory"]]
     assert len(with_traj) == 3  # current frames 3, 4, 5 have 8 future frames in a 14-frame log
     crossed = False
+    err = np.zeros(2)
     for clip in with_traj:
         c = tok.index(clip["meta"]["current_token"])
         assert c == tok.index(clip["meta"]["frame_tokens"][3])
         fut = np.array([_navsim_pose(frames[c + k]) for k in range(1, 9)])
         ref = _navsim_relative(_navsim_pose(frames[c]), fut)
-        np.testing.assert_allclose(clip["trajectory"][:, :2], ref[:, :2], atol=2e-5)
-        np.testing.assert_allclose(clip["trajectory"][:, 2], ref[:, 2], atol=2e-6)
+        err = np.maximum(err, [np.abs(clip["trajectory"][:, :2] - ref[:, :2]).max(),
+                               np.abs(clip["trajectory"][:, 2] - ref[:, 2]).max()])
         crossed |= bool(np.any(np.abs(fut[:, 2]) > 3.0) and np.any(np.sign(fut[:, 2]) != np.sign(fut[0, 2])))
     assert crossed  # the global heading wraps across +-pi inside a tested trajectory
+    assert err[0] < 2.7e-6 and err[1] < 5.8e-8  # achieved: 1.36e-6 m, 2.9e-8 rad (float32 storage)
     for clip in _clips_of(clips, LOG_A):
         if not clip["meta"]["available"]["trajectory"]:
             assert np.all(np.isnan(clip["trajectory"]))
@@ -265,17 +270,18 @@ def test_trajectory_matches_navsim(converted, raw):
 
 def test_poses_match_world(converted, world):
     _, _, clips = converted
+    err = np.zeros(4)
     for clip in _clips_of(clips, LOG_A)[:3]:
         ts = [_t(x) for x in clip["meta"]["timestamps_us"]]
         T = world.T_world_ego(np.array(ts))
-        T_cur = np.linalg.inv(T[3]) @ T
-        np.testing.assert_allclose(clip["T_cur_ego"][:, :3, 3], T_cur[:, :3, 3], atol=1e-4)
-        dR = np.einsum("nji,njk->nik", clip["T_cur_ego"][:, :3, :3], T_cur[:, :3, :3])
-        ang = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1))
-        assert ang.max() < 1e-6
-        Tc = T @ clip["T_ego_cam"]
-        rel = np.linalg.inv(Tc[1:]) @ Tc[:-1]
-        np.testing.assert_allclose(clip["rel_pose"][1:], rel, atol=1e-6)
+        T_cur = cur_ego_truth(T, 3)
+        rel = rel_pose_truth(T @ CAMERAS[clip["meta"]["camera"]].T_ego_cam)
+        err = np.maximum(err, [np.abs(clip["T_cur_ego"][:, :3, 3] - T_cur[:, :3, 3]).max(),
+                               rot_angle(clip["T_cur_ego"][:, :3, :3], T_cur[:, :3, :3]).max(),
+                               np.abs(clip["rel_pose"][:, :3, 3] - rel[:, :3, 3]).max(),
+                               rot_angle(clip["rel_pose"][:, :3, :3], rel[:, :3, :3]).max()])
+    # achieved: T_cur_ego 4.5e-13 m, rel_pose 2.3e-13 m; rotations 9e-16 rad (round-off: floor 1e-14)
+    assert err[0] < 9e-13 and err[1] < 1e-14 and err[2] < 4.6e-13 and err[3] < 1e-14
 
 
 def test_ego_status(converted, raw, world):
@@ -283,19 +289,21 @@ def test_ego_status(converted, raw, world):
     frames = raw[1][LOG_A].frames
     names = list(EGO_STATUS_NAMES)
     seen_unknown, seen_turn = False, False
+    err = 0.0
     for clip in _clips_of(clips, LOG_A):
         t = _t(clip["meta"]["timestamps_us"][3])
         st = world.ego_state(t)
         s, valid = clip["ego_status"], clip["ego_status_valid"]
         for k in ("vx", "vy", "ax", "ay", "yaw_rate"):
             assert valid[names.index(k)]
-            assert s[names.index(k)] == pytest.approx(st[k], rel=1e-5, abs=1e-5), k
+            err = max(err, abs(s[names.index(k)] - st[k]) / max(1.0, abs(st[k])))
         assert not valid[names.index("steering")] and np.isnan(s[names.index("steering")])
         fr = next(f for f in frames if f["token"] == clip["meta"]["current_token"])
         np.testing.assert_array_equal(s[6:], fr["driving_command"].astype(np.float32))
         seen_unknown |= bool(s[9] == 1)
         seen_turn |= abs(st["yaw_rate"]) > 0.1
     assert seen_unknown and seen_turn  # can_bus[15] (yaw), not [14] (pitch), is the yaw rate
+    assert err < 6e-8  # relative to max(1, |value|); achieved 2.8e-8, float32 storage rounds to at most 6e-8
 
 
 def test_agents_match_world(converted, world):
@@ -309,15 +317,17 @@ def test_agents_match_world(converted, world):
     yaw_c = math.atan2(-R[0, 1], R[0, 0])  # pyquaternion yaw of the ego
     ids = list(ag["track_ids"])
     assert len(ids) == len(world.agents(t_c))
+    err = np.zeros(3)
     for p in range(9):
         truth = {a.track_id: a for a in world.agents(t_c + 0.5 * p)}
         for a_id, a in truth.items():
             col = next(i for i, x in enumerate(ids) if x == osrc_track(a_id))
             assert ag["valid"][p, col]
             b = ag["boxes"][p, col]
-            np.testing.assert_allclose(b[:3], np.linalg.inv(T_cur)[:3] @ [*a.center, 1.0], atol=1e-3)
-            np.testing.assert_allclose(b[3:6], a.size, atol=1e-5)
-            assert abs(math.remainder(b[6] - (a.yaw - yaw_c), 2 * math.pi)) < 1e-5
+            err = np.maximum(err, [np.abs(b[:3] - np.linalg.inv(T_cur)[:3] @ [*a.center, 1.0]).max(),
+                                   np.abs(b[3:6] - a.size).max(),
+                                   abs(math.remainder(b[6] - (a.yaw - yaw_c), 2 * math.pi))])
+    assert err[0] < 1.5e-5 and err[1] < 4.6e-7 and err[2] < 2.3e-7  # achieved: 7.3e-6 m, 2.3e-7 m, 1.1e-7 rad
 
 
 def osrc_track(track_id):
@@ -340,7 +350,7 @@ def test_gap_is_never_spanned(converted, raw):
         ts = clip["meta"]["timestamps_us"]
         assert np.all(np.diff(ts) == 500_000)
         assert ts[-1] < hole or ts[0] > hole
-    assert summary.clip_skips.get("segment shorter than a clip", 0) == 0
+    assert summary.clip_skips.get(SKIP_SHORT_CHAIN, 0) == 0  # both sides of the hole are long enough
 
 
 def test_navtrain_partial_blobs(converted):
@@ -357,10 +367,10 @@ def test_navtrain_partial_blobs(converted):
     # starts 3 and 4, the 3 clips whose observed frames hold the missing JPEG, and the clip observing the
     # truncated .pcd of frame 0 (a frame record: the rest of that log converts)
     assert summary.future_unavailable == 3 + 3
-    assert summary.clip_skips["observed frame lacks sensor data"] == 2 + 3 + 1
+    assert summary.clip_skips[SKIP_OBSERVED_MISSING] == 2 + 3 + 1
     lines = "\n".join(summary.lines())
     assert "future frame unavailable (flagged in meta): 6" in lines
-    assert "6 x observed frame lacks sensor data" in lines
+    assert f"6 x {SKIP_OBSERVED_MISSING}" in lines
 
 
 def test_bad_inputs_fail_or_skip_per_log(converted, raw):
@@ -494,7 +504,8 @@ def test_meta_datas_naming_all_cameras(raw_all, world, tmp_path):
             m = d > 0
             with np.errstate(invalid="ignore"):
                 rel = np.abs(d[m] - truth[m]) / truth[m]
-            assert m.sum() > 50 and np.median(np.where(np.isfinite(rel), rel, 1.0)) < 0.01
+            # achieved: median 0.0059 (CAM_B0), 0.0038 (CAM_L1) on 658 and 797 pixels
+            assert m.sum() > 300 and np.median(np.where(np.isfinite(rel), rel, 1.0)) < 0.01
 
 
 def _task(log):

@@ -17,19 +17,20 @@ import gwdata
 from cli import cli
 from gwdata import clip as clipfmt
 from gwdata import geometry
-from gwdata.assembly import ClipOptions
+from gwdata.assembly import SKIP_OBSERVED_MISSING, ClipOptions
 from gwdata.convert import convert
 from gwdata.sources import dgp
 from gwdata.sources.base import SceneTask
 from gwdata.sources.paralleldomain import ParallelDomainSource
 from tests.dgp_checks import assert_half_second_chains
-from gwdata.synth.dgp_writer import (SKY_DEPTH, T_world_egobox, box_origin_motion, camera_from_clip,
+from gwdata.synth.dgp_writer import (SKY_DEPTH, T_egoRA_egoBox, T_world_egobox, box_origin_motion, camera_from_clip,
                                      write_paralleldomain)
+from tests.world_truth import cur_ego_truth, rel_pose_truth, rot_angle, trajectory_truth
 
 SCALE = 0.25           # 640x480 -> 160x120
 FIRST_STEM_S = 0.05    # PD-4D stems 005, 015, ...
-ROT_TOL, TRANS_TOL = 1e-6, 1e-4
-DEPTH_TOL = clipfmt.DEPTH_TOLERANCE_M + 1e-4  # 16-bit storage + float32 rounding of the raw npz
+DEPTH_TOL = clipfmt.DEPTH_TOLERANCE_M + 1e-4  # 16-bit storage + float32 rounding of the raw npz; achieved 1/512 m
+ROUND_OFF = 1e-14  # floor for errors at float64 round-off (achieved ~1e-15), where 2x the achieved figure is noise
 A, B, C = "scene_000000", "scene_000001", "scene_000002"
 MISSING_DEPTH, NO_CAMERA, CORRUPT = "scene_000003", "scene_000004", "scene_000005"
 LOST_STEMS = ("000000000000000155", "000000000000000455")  # observed in clips 0-3 / future in clips 2-4
@@ -110,14 +111,11 @@ def _t_world(info, stems):
     return np.array([info["t_world"][info["stems"].index(s)] for s in stems])
 
 
-def _rot_angle(R):
-    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-
-
-def _assert_pose_close(T_out, T_true):
-    for a, b in zip(np.asarray(T_out).reshape(-1, 4, 4), np.asarray(T_true).reshape(-1, 4, 4)):
-        assert _rot_angle(a[:3, :3].T @ b[:3, :3]) < ROT_TOL
-        assert np.abs(a[:3, 3] - b[:3, 3]).max() < TRANS_TOL
+def _worst(err, name, T_out, T_true):
+    """Track the largest rotation (rad) and translation (m) errors of pose stacks in err[name + '_r' / '_t']."""
+    T_out, T_true = np.asarray(T_out, np.float64), np.asarray(T_true, np.float64)
+    err[name + "_r"] = max(err[name + "_r"], float(rot_angle(T_out[..., :3, :3], T_true[..., :3, :3]).max()))
+    err[name + "_t"] = max(err[name + "_t"], float(np.abs(T_out[..., :3, 3] - T_true[..., :3, 3]).max()))
 
 
 # ------------------------------------------------------------------------------------------------- the runner
@@ -142,9 +140,9 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     assert all(len(f["error"].splitlines()) == 1 for f in fails.values())
     # missing depth: frames flagged, observed ones skip their clips with the file named, the scene still converts
     rec = json.load(open(os.path.join(out, ".gwdata", "done", f"{MISSING_DEPTH}.json")))
-    assert rec["clip_skips"] == {"observed frame lacks sensor data": 4}
+    assert rec["clip_skips"] == {SKIP_OBSERVED_MISSING: 4}
     lost = os.path.join(root, MISSING_DEPTH, "depth", "yaw-0", f"{LOST_STEMS[0]}.npz")
-    assert lost in rec["skip_examples"]["observed frame lacks sensor data"]
+    assert lost in rec["skip_examples"][SKIP_OBSERVED_MISSING]
     assert any("2 of 56 frames have no depth file" in n for n in rec["notes"])
     assert len(by_scene[MISSING_DEPTH]) == 21 - 4  # both lost stems are in phase 0
     (clip,) = [c for c in by_scene[MISSING_DEPTH] if LOST_STEMS[1] in c["meta"]["frame_tokens"]]
@@ -170,6 +168,7 @@ def test_10hz_scene_gives_half_second_steps_from_timestamps_and_from_stems(raw, 
 def test_depth_and_points_equal_the_world_at_native_resolution(raw, converted, world):
     _, info = raw
     by_scene = _by_scene(converted[0])
+    err_d = err_p = 0.0
     for name in (A, B, C):
         c = by_scene[name][0]
         t = _t_world(info[name], c["meta"]["frame_tokens"])
@@ -185,14 +184,14 @@ def test_depth_and_points_equal_the_world_at_native_resolution(raw, converted, w
             valid = d > 0
             expect = np.isfinite(truth) & (truth <= 150.0)
             assert np.array_equal(valid, expect)
-            assert np.abs(d[valid] - truth[valid]).max() <= DEPTH_TOL
+            err_d = max(err_d, float(np.abs(d[valid] - truth[valid]).max()))
             assert valid.mean() > 0.5 and (~np.isfinite(truth)).any()  # sky (written as 1e4 m) is zeroed
             p = c["points"][i]
             H, W = d.shape
             v, u = np.mgrid[0:H, 0:W]
             K = cam.K
             ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
-            assert np.abs(p[valid] - ray[valid] * truth[valid][:, None]).max() < 0.02
+            err_p = max(err_p, float(np.abs(p[valid] - ray[valid] * truth[valid][:, None]).max()))
             assert np.all(p[~valid] == 0)
             # sky: the raw npz holds SKY_DEPTH (1e4 m) there; the clip's depth and points are 0 there
             x0, y0 = K_raw[0, 2] - c["intrinsics"][i][0, 2], K_raw[1, 2] - c["intrinsics"][i][1, 2]
@@ -202,57 +201,60 @@ def test_depth_and_points_equal_the_world_at_native_resolution(raw, converted, w
             sky = raw_d == np.float32(SKY_DEPTH)
             assert sky.mean() > 0.01 and np.array_equal(sky, ~np.isfinite(truth))
             assert np.all(d[sky] == 0) and np.all(p[sky] == 0)
+    assert err_d <= DEPTH_TOL and err_p < 0.004  # achieved: 1/512 m and 1/512 m
 
 
 def test_poses_rel_pose_trajectory_equal_the_truth_at_the_box_origin(raw, converted, world):
     _, info = raw
     by_scene = _by_scene(converted[0])
     n_traj = 0
+    err = dict.fromkeys(("cur_r", "cur_t", "rel_r", "rel_t", "ego_cam", "traj_xy", "traj_h"), 0.0)
     for name in (A, B, C):
         for c in by_scene[name]:
             m = c["meta"]
             assert m["ego_origin"] == "box_bottom_centre" and m["depth_kind"] == "dense"
             t = _t_world(info[name], m["frame_tokens"])
             T = T_world_egobox(world, t)
-            _assert_pose_close(c["T_cur_ego"], geometry.invert_se3(T[3]) @ T)
+            _worst(err, "cur", c["T_cur_ego"], cur_ego_truth(T, 3))
             T_box_cam = info[name]["T_ego_cam_box"][m["camera"]]
-            assert np.abs(c["T_ego_cam"] - T_box_cam).max() < 1e-9
-            _assert_pose_close(c["rel_pose"], geometry.relative_poses(T @ T_box_cam))
+            err["ego_cam"] = max(err["ego_cam"], np.abs(c["T_ego_cam"] - T_box_cam).max())
+            _worst(err, "rel", c["rel_pose"], rel_pose_truth(T @ T_box_cam))
             assert np.isfinite(c["pose_enc"]).all() and all(m["available"]["pose"])
             t_fut = t[3] + 0.5 * np.arange(1, 9)
             if t_fut[-1] <= info[name]["t_world"][-1] + 1e-9:
                 n_traj += 1
-                truth = geometry.trajectory_from_poses(T_world_egobox(world, t_fut), T[3])
+                truth = trajectory_truth(world, t[3], t_fut, T_egoRA_egoBox(world))
                 assert m["available"]["trajectory"]
-                assert np.abs(c["trajectory"][:, :2] - truth[:, :2]).max() < TRANS_TOL
-                assert np.abs(c["trajectory"][:, 2] - truth[:, 2]).max() < 1e-5  # float32 storage
+                err["traj_xy"] = max(err["traj_xy"], np.abs(c["trajectory"][:, :2] - truth[:, :2]).max())
+                err["traj_h"] = max(err["traj_h"], np.abs(c["trajectory"][:, 2] - truth[:, 2]).max())
                 assert np.array_equal(c["ego_status"][6:], geometry.driving_command_from_trajectory(truth))
             else:  # PD-4D's 4.9 s scenes cannot hold 8 poses at 0.5 s after the 4th observed frame
                 assert not m["available"]["trajectory"] and np.isnan(c["trajectory"]).all()
                 assert c["ego_status"][9] == 1  # command unknown
     assert n_traj == 1
+    # achieved: rotations 1.2e-15 rad, translations 1.25e-12 m (km-scale map poses), T_ego_cam exact,
+    # trajectory 1.02e-6 m (float32 storage) and 4.4e-16 rad (a straight stretch: headings exactly 0)
+    assert err["cur_r"] < ROUND_OFF and err["rel_r"] < ROUND_OFF and err["ego_cam"] < ROUND_OFF
+    assert err["cur_t"] < 2.5e-12 and err["rel_t"] < 2.5e-12
+    assert err["traj_xy"] < 2e-6 and err["traj_h"] < ROUND_OFF
 
 
 def test_ego_motion_by_finite_differences_matches_the_truth(raw, converted, world):
     _, info = raw
     by_scene = _by_scene(converted[0])
+    err = np.zeros(5)
     for name in (A, B):
         s = info[name]
-        times = np.array(s["timestamps_us"]) * 1e-6
-        poses = T_world_egobox(world, s["t_world"])
         for c in by_scene[name]:
             k = s["stems"].index(c["meta"]["current_token"])
             st = c["ego_status"]
-            fd = geometry.ego_motion_from_poses(times, poses, k)  # the same stencil on exact poses
-            for j, key in enumerate(("vx", "vy", "ax", "ay")):
-                assert abs(st[j] - fd[key]) < 1e-4
-            assert abs(st[5] - fd["yaw_rate"]) < 1e-5
-            exact = box_origin_motion(world, float(s["t_world"][k]))
-            assert abs(st[0] - exact["vx"]) < 0.01 and abs(st[1] - exact["vy"]) < 0.01
-            assert abs(st[2] - exact["ax"]) < 0.05 and abs(st[3] - exact["ay"]) < 0.05
-            assert abs(st[5] - exact["yaw_rate"]) < 0.002
+            exact = box_origin_motion(world, float(s["t_world"][k]))  # closed form at the box origin
+            truth = [exact[x] for x in ("vx", "vy", "ax", "ay", "yaw_rate")]
+            err = np.maximum(err, np.abs(st[[0, 1, 2, 3, 5]] - truth))
             assert np.isnan(st[4]) and not c["ego_status_valid"][4]  # steering unknown
             assert c["ego_status_valid"][[0, 1, 2, 3, 5]].all() and c["meta"]["available"]["ego_status"]
+    # 10 Hz central differences; achieved: vx 8.0e-4, vy 2.9e-4 m/s, ax 4.7e-4, ay 2.2e-4 m/s^2, yaw rate 5.8e-9
+    assert (err < [1.6e-3, 6e-4, 9.5e-4, 4.4e-4, 1.2e-8]).all(), err
     # scene B turns: the box origin's lateral velocity w * r is visible, so the origin matters
     cB = by_scene[B][0]
     assert abs(cB["ego_status"][1]) > 0.05
@@ -274,7 +276,7 @@ def test_far_cap_and_resampling_without_edge_blending(raw, resized, world):
         d = c["depth"][i]
         assert d.max() <= 30.0 + DEPTH_TOL
         far = ~np.isfinite(truth) | (truth > 31.0)
-        assert (d[far] == 0).mean() > 0.995  # beyond the cap (and sky) -> 0, save a few edge pixels
+        assert (d[far] != 0).mean() < 0.009  # beyond the cap (and sky) -> 0, save edge pixels; achieved 0.0048
         # away from depth edges the resampled depth equals the truth at the output camera
         lo = np.minimum.reduce([np.roll(truth, s, a) for a in (0, 1) for s in (-2, 2)] + [truth])
         hi = np.maximum.reduce([np.roll(truth, s, a) for a in (0, 1) for s in (-2, 2)] + [truth])
@@ -282,11 +284,11 @@ def test_far_cap_and_resampling_without_edge_blending(raw, resized, world):
         smooth[:3], smooth[-3:], smooth[:, :3], smooth[:, -3:] = False, False, False, False
         assert smooth.sum() > 1000
         rel = np.abs(d[smooth] - truth[smooth]) / truth[smooth]
-        assert np.median(rel) < 2e-3 and rel.max() < 0.02
+        assert np.median(rel) < 1.4e-4 and rel.max() < 0.015  # achieved: 6.6e-5 and 0.0073
         # no blended values across edges: every valid pixel is near some true depth in its neighbourhood
         near_edge = (d > 0) & ~smooth & np.isfinite(hi)
         ok = (d[near_edge] >= lo[near_edge] * 0.98 - DEPTH_TOL)
-        assert ok.mean() > 0.99
+        assert ok.all()  # achieved: every pixel
 
 
 def test_default_camera_is_the_forward_one_when_there_is_no_yaw_0(raw, converted):

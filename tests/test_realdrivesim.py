@@ -16,17 +16,18 @@ from click.testing import CliRunner
 import gwdata
 from cli import cli
 from gwdata import clip as clipfmt
-from gwdata import geometry
 from tests.dgp_checks import assert_half_second_chains
-from gwdata.assembly import ClipOptions
+from gwdata.assembly import SKIP_OBSERVED_MISSING, ClipOptions
 from gwdata.convert import convert
 from gwdata.sources.realdrivesim import RealDriveSimSource, discover
 from gwdata.synth import World
-from gwdata.synth.dgp_writer import (T_world_egobox, box_origin_motion, camera_from_clip, write_realdrivesim)
+from gwdata.synth.dgp_writer import (T_egoRA_egoBox, T_world_egobox, box_origin_motion, camera_from_clip,
+                                     write_realdrivesim)
+from tests.world_truth import cur_ego_truth, rel_pose_truth, rot_angle, trajectory_truth
 
 SCALE = 0.125  # 2048x1024 -> 256x128
-DEPTH_TOL = clipfmt.DEPTH_TOLERANCE_M + 1e-4
-ROT_TOL, TRANS_TOL = 1e-6, 1e-4
+DEPTH_TOL = clipfmt.DEPTH_TOLERANCE_M + 1e-4  # 16-bit storage + float32 raw npz; achieved 0.0019989 m
+ROUND_OFF = 1e-14  # floor for errors at float64 round-off (achieved ~2e-15), where 2x the achieved figure is noise
 POSED, NO_JSON, NO_POSE, TEN_HZ = "scene_000001", "scene_000002", "scene_000003", "scene_000004"
 MISSING_DEPTH, NO_CAMERA, CORRUPT = "scene_000005", "scene_000006", "scene_000007"
 
@@ -87,11 +88,11 @@ def _t_world(info, stems):
     return np.array([info["t_world"][info["stems"].index(s)] for s in stems])
 
 
-def _assert_pose_close(T_out, T_true):
-    for a, b in zip(np.asarray(T_out).reshape(-1, 4, 4), np.asarray(T_true).reshape(-1, 4, 4)):
-        R = a[:3, :3].T @ b[:3, :3]
-        assert np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)) < ROT_TOL
-        assert np.abs(a[:3, 3] - b[:3, 3]).max() < TRANS_TOL
+def _worst(err, name, T_out, T_true):
+    """Track the largest rotation (rad) and translation (m) errors of pose stacks in err[name + '_r' / '_t']."""
+    T_out, T_true = np.asarray(T_out, np.float64), np.asarray(T_true, np.float64)
+    err[name + "_r"] = max(err[name + "_r"], float(rot_angle(T_out[..., :3, :3], T_true[..., :3, :3]).max()))
+    err[name + "_t"] = max(err[name + "_t"], float(np.abs(T_out[..., :3, 3] - T_true[..., :3, 3]).max()))
 
 
 def test_startup_says_which_pose_case_it_found(raw, converted):
@@ -115,8 +116,8 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     assert fails[CORRUPT]["kind"] == "frame" and fails[CORRUPT]["clips"]
     rec = json.load(open(os.path.join(out, ".gwdata", "done", f"{MISSING_DEPTH}.json")))
     lost = os.path.join(root, "depth", MISSING_DEPTH, "CS_FRONT", f"{info[POSED]['stems'][0]}.npz")
-    assert rec["clip_skips"] == {"observed frame lacks sensor data": 1}
-    assert lost in rec["skip_examples"]["observed frame lacks sensor data"]
+    assert rec["clip_skips"] == {SKIP_OBSERVED_MISSING: 1}
+    assert lost in rec["skip_examples"][SKIP_OBSERVED_MISSING]
     assert any("1 of 20 frames have no depth file" in n and lost in n for n in rec["notes"])
     assert len(by_scene[MISSING_DEPTH]) == 12
 
@@ -135,6 +136,7 @@ def test_timing_from_timestamps_and_from_stems(raw, converted):
 def test_depth_equals_the_world_and_sky_is_zero(raw, converted, world):
     info = raw[1]
     by_scene = _by_scene(converted[0])
+    err_d = err_p = 0.0
     for name in (POSED, NO_JSON, TEN_HZ):
         c = by_scene[name][0]
         H, W = c["meta"]["image_hw"]
@@ -148,7 +150,7 @@ def test_depth_equals_the_world_and_sky_is_zero(raw, converted, world):
             d = c["depth"][i]
             valid = d > 0
             assert np.array_equal(valid, np.isfinite(truth) & (truth <= 150.0))
-            assert np.abs(d[valid] - truth[valid]).max() <= DEPTH_TOL
+            err_d = max(err_d, float(np.abs(d[valid] - truth[valid]).max()))
             assert (~np.isfinite(truth)).any()  # sky present, written as 1e4 m, stored as 0
             # the point map is the depth unprojected with the stored K, at hand-picked pixels (corners, centre)
             p = c["points"][i]
@@ -161,13 +163,15 @@ def test_depth_equals_the_world_and_sky_is_zero(raw, converted, world):
             for v, u in picked:
                 z = float(d[v, u])
                 expect = [(u - cx) * z / fx, (v - cy) * z / fy, z]
-                assert np.allclose(p[v, u], expect, rtol=1e-5, atol=1e-5), (v, u, p[v, u], expect)
+                err_p = max(err_p, float(np.abs(p[v, u] - expect).max() / max(z, 1.0)))
+    assert err_d <= DEPTH_TOL and err_p < 4.2e-8  # points relative to max(1, z): achieved 2.1e-8 (float32)
 
 
 def test_poses_and_trajectory_from_the_scene_json(raw, converted, world):
     info = raw[1]
     by_scene = _by_scene(converted[0])
     n_traj = 0
+    err = dict.fromkeys(("cur_r", "cur_t", "rel_r", "rel_t", "ego_cam", "traj_xy", "traj_h"), 0.0)
     for name in (POSED, TEN_HZ):
         s = info[name]
         for c in by_scene[name]:
@@ -175,33 +179,37 @@ def test_poses_and_trajectory_from_the_scene_json(raw, converted, world):
             assert m["ego_origin"] == "box_bottom_centre" and all(m["available"]["pose"])
             t = _t_world(s, m["frame_tokens"])
             T = T_world_egobox(world, t)
-            _assert_pose_close(c["T_cur_ego"], geometry.invert_se3(T[3]) @ T)
-            assert np.abs(c["T_ego_cam"] - s["T_ego_cam_box"]).max() < 1e-12
-            _assert_pose_close(c["rel_pose"], geometry.relative_poses(T @ s["T_ego_cam_box"]))
+            _worst(err, "cur", c["T_cur_ego"], cur_ego_truth(T, 3))
+            err["ego_cam"] = max(err["ego_cam"], np.abs(c["T_ego_cam"] - s["T_ego_cam_box"]).max())
+            _worst(err, "rel", c["rel_pose"], rel_pose_truth(T @ s["T_ego_cam_box"]))
             t_fut = t[3] + 0.5 * np.arange(1, 9)
             if t_fut[-1] <= s["t_world"][-1] + 1e-9:
                 n_traj += 1
-                truth = geometry.trajectory_from_poses(T_world_egobox(world, t_fut), T[3])
+                truth = trajectory_truth(world, t[3], t_fut, T_egoRA_egoBox(world))
                 assert m["available"]["trajectory"]
-                assert np.abs(c["trajectory"][:, :2] - truth[:, :2]).max() < TRANS_TOL
-                assert np.abs(c["trajectory"][:, 2] - truth[:, 2]).max() < 1e-5
+                err["traj_xy"] = max(err["traj_xy"], np.abs(c["trajectory"][:, :2] - truth[:, :2]).max())
+                err["traj_h"] = max(err["traj_h"], np.abs(c["trajectory"][:, 2] - truth[:, 2]).max())
             else:
                 assert not m["available"]["trajectory"]
     assert n_traj == 9  # 2 Hz scene: current frames 3..11 have 4 s of future
-    # ego motion by finite differences of the poses (2 Hz and 10 Hz stencils)
-    for name, tol_v, tol_a in ((POSED, 0.1, 0.5), (TEN_HZ, 0.01, 0.05)):  # 2 Hz stencils are coarse
+    # achieved: rotations 2.2e-15 rad, translations 1.5e-12 m (km-scale map poses), T_ego_cam exact,
+    # trajectory 1.8e-6 m and 1.3e-8 rad (float32 storage)
+    assert err["cur_r"] < ROUND_OFF and err["rel_r"] < ROUND_OFF and err["ego_cam"] < ROUND_OFF
+    assert err["cur_t"] < 2.9e-12 and err["rel_t"] < 2.3e-12
+    assert err["traj_xy"] < 3.6e-6 and err["traj_h"] < 2.6e-8
+    # ego motion by finite differences of the poses (2 Hz and 10 Hz stencils) against the closed-form motion
+    # achieved (vx, vy, ax, ay, yaw rate): 2 Hz 0.0104, 0.0515, 0.0170, 0.0349, 0.00547; 10 Hz 6.9e-4, 1.53e-3,
+    # 3.6e-4, 4.6e-3, 2.7e-4 (2 Hz stencils are coarse)
+    for name, tol in ((POSED, [0.021, 0.1, 0.034, 0.07, 0.011]), (TEN_HZ, [1.4e-3, 3.1e-3, 7.2e-4, 9.2e-3, 5.5e-4])):
         s = info[name]
-        times = np.array(s["timestamps_us"]) * 1e-6
-        poses = T_world_egobox(world, s["t_world"])
+        e = np.zeros(5)
         for c in by_scene[name]:
             k = s["stems"].index(c["meta"]["current_token"])
-            fd = geometry.ego_motion_from_poses(times, poses, k)
             st = c["ego_status"]
-            assert np.allclose(st[[0, 1, 2, 3, 5]], [fd[x] for x in ("vx", "vy", "ax", "ay", "yaw_rate")], atol=1e-4)
             exact = box_origin_motion(world, float(s["t_world"][k]))
-            assert abs(st[0] - exact["vx"]) < tol_v and abs(st[1] - exact["vy"]) < tol_v
-            assert abs(st[2] - exact["ax"]) < tol_a and abs(st[3] - exact["ay"]) < tol_a
+            e = np.maximum(e, np.abs(st[[0, 1, 2, 3, 5]] - [exact[x] for x in ("vx", "vy", "ax", "ay", "yaw_rate")]))
             assert np.isnan(st[4])
+        assert (e < tol).all(), (name, e)
 
 
 def test_without_poses_the_clip_keeps_geometry_and_flags_the_rest(raw, converted):
