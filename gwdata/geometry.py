@@ -148,6 +148,8 @@ def transform_points(T, points) -> np.ndarray:
     """Apply T_a_b (4, 4) to points (..., 3) in frame b -> points in frame a, float64."""
     T = np.asarray(T, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 2:  # (3, 3) @ (3, N) is several times faster than (N, 3) @ (3, 3) in numpy
+        return (T[:3, :3] @ p.T).T + T[:3, 3]
     return p @ T[:3, :3].T + T[:3, 3]
 
 
@@ -178,33 +180,40 @@ def relative_poses(T_world_cam) -> np.ndarray:
 # Projection and point maps
 
 
-def project_to_depth(points_cam, K, image_hw, min_depth: float = 1.0, max_depth: float = 150.0) -> np.ndarray:
-    """Z-buffered sparse depth map from points in camera coordinates (OpenCV axes).
+def project_to_depth(points, K, image_hw, min_depth: float = 1.0, max_depth: float = 150.0,
+                     T_cam_points=None) -> np.ndarray:
+    """Z-buffered sparse depth map from points (OpenCV camera axes), in one vectorised pass.
 
     Args:
-        points_cam: (N, 3) points in the camera frame.
+        points: (N, 3) points in the camera frame, or in frame b when ``T_cam_points`` (T_cam_b) is given.
         K: (3, 3) pinhole intrinsics of the target image.
         image_hw: (H, W) of the target image.
         min_depth, max_depth: valid camera-z range in metres (inclusive).
+        T_cam_points: optional (4, 4) T_cam_b; applied in the same pass as K (no (N, 3) intermediate).
     Returns:
         (H, W) float32 depth (camera z) with 0 where no point lands. Each point goes to the pixel whose centre
-        is nearest to its projection; where several land on one pixel the nearest (smallest z) wins.
+        is nearest to its projection; where several land on one pixel the nearest (smallest z) wins. Points
+        with a non-finite coordinate are dropped.
     """
     H, W = int(image_hw[0]), int(image_hw[1])
-    p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     depth = np.zeros((H, W), dtype=np.float32)
-    z = p[:, 2]
-    ok = np.isfinite(p).all(axis=1) & (z >= min_depth) & (z <= max_depth)
-    if not np.any(ok):
+    P = np.eye(3, 4) if T_cam_points is None else np.asarray(T_cam_points, dtype=np.float64)[:3]
+    M = np.asarray(K, dtype=np.float64)[:2] @ P
+    with np.errstate(invalid="ignore", over="ignore"):  # non-finite points are dropped below
+        uv = M[:, :3] @ p.T  # (2, N): row-wise layout keeps the masks and divisions contiguous
+        uv += M[:, 3:]
+        z = P[2, :3] @ p.T + P[2, 3]  # camera z
+    keep = np.flatnonzero((z >= min_depth) & (z <= max_depth))  # NaN fails both comparisons
+    if keep.size == 0:
         return depth
-    p, z = p[ok], z[ok]
-    uvw = p @ np.asarray(K, dtype=np.float64).T
-    u = np.rint(uvw[:, 0] / z).astype(np.int64)
-    v = np.rint(uvw[:, 1] / z).astype(np.int64)
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    z = z[keep]
+    u = np.rint(uv[0, keep] / z)
+    v = np.rint(uv[1, keep] / z)
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)  # on floats, before the cast: drops NaN/inf x, y
     if not np.any(inside):
         return depth
-    pix = v[inside] * W + u[inside]
+    pix = (v[inside] * W + u[inside]).astype(np.int64)
     zi = z[inside]
     order = np.lexsort((zi, pix))  # by pixel, then by depth: the first of each pixel run is the nearest
     pix, zi = pix[order], zi[order]

@@ -120,7 +120,10 @@ def read_pcd_xyz(path) -> np.ndarray:
         if rec.dtype.names is None or k not in rec.dtype.names:
             raise BadInput(f"PCD has no field {k!r} (fields: {', '.join(rec.dtype.names or ())})", path)
     xyz = np.empty((rec.shape[0], 3), dtype=np.float64)
+    ok = None
     for i, k in enumerate(("x", "y", "z")):
-        xyz[:, i] = rec[k]
-    ok = np.isfinite(xyz).all(axis=1)
+        col = rec[k]
+        xyz[:, i] = col
+        fin = np.isfinite(col)  # per field at the stored dtype: cheaper than a row-wise reduction
+        ok = fin if ok is None else ok & fin
     return xyz if ok.all() else xyz[ok]
