@@ -186,6 +186,7 @@ class StreamAssembler:
         self._frame_notes = {}  # stream index -> its records
         self._cache = {}
         self._pose_valid = {}
+        self._next_traj = {}  # stream index -> next frame at the trajectory step (None: a gap)
         self._undistort = imaging.Undistorter()
         self._depth_tally = depth_quality.DepthTally(opts.min_depth, opts.max_depth)
         self._depth_stats = None  # () -> SampleStats of the frame whose depth _depth made last
@@ -243,7 +244,7 @@ class StreamAssembler:
             return self._cache[j]
         f = self.frames[j]
         missing = []
-        image = None
+        image, r = None, 1
         try:
             if f.image_path is None:
                 missing.append("no image")
@@ -251,22 +252,21 @@ class StreamAssembler:
                 # not an error: partial distributions (navtrain) ship only some blobs; the item is unavailable
                 missing.append(f"image {f.image_path} missing")
             else:
-                image = self.src.read_image(f.image_path)
-                self._native_hw(f, image)
+                image, r = self._read_image(f)  # BGR, decoded at 1/r scale
         except BadInput as e:  # one unreadable image costs only the clips that observe this frame
             image = None
             self._frame_failed(j, e, missing)
-        hw = self._native_hw(f, image) or self._stream_hw()
+        hw = self._native_hw(f, image if r == 1 else None) or self._stream_hw()
         if hw is None:
             raise BadInput(f"no image of camera {self.camera} exists to take the native size from")
         plan = self._plan_for(f, hw)
         jpeg = None
-        if image is not None:
+        if image is not None:  # BGR end to end (decode, resample, encode): no channel swap on the hot path
             if imaging.has_distortion(f.distortion):
-                out = self._undistort(image, f.K, f.distortion, plan)
+                out = self._undistort(image, f.K, f.distortion, plan, reduce=r)
             else:
-                out = imaging.resample_image(image, plan)
-            jpeg = clipfmt.encode_jpeg(out)
+                out = imaging.resample_image(image, plan, reduce=r)
+            jpeg = clipfmt.encode_jpeg_bgr(out)
         try:
             depth = self._depth(f, plan, hw, missing)
         except BadInput as e:
@@ -291,6 +291,23 @@ class StreamAssembler:
         self.frames_processed += 1
         return prod
 
+    def _read_image(self, f):
+        """(BGR image, r) of frame f, checked against the native size its records give. A JPEG is decoded at
+        1/r scale when the records give that size and the output is small enough (imaging.jpeg_reduction)."""
+        if f.image_hw is None:
+            image, r = self.src.read_image_bgr(f.image_path)
+            self._native_hw(f, image)
+            return image, r
+        hw = tuple(int(x) for x in f.image_hw)
+        image, r = self.src.read_image_bgr(f.image_path, imaging.jpeg_reduction(hw, self._plan_for(f, hw)))
+        if r == 1:
+            self._native_hw(f, image)
+        elif image.shape[:2] != imaging.reduced_hw(hw, r):
+            H, W = image.shape[:2]
+            raise BadInput(f"image decodes to {W}x{H} at 1/{r} scale, the records say {hw[1]}x{hw[0]}",
+                           f.image_path)
+        return image, r
+
     def _stream_hw(self):
         for f in self.frames:
             if f.image_hw is not None:
@@ -298,7 +315,7 @@ class StreamAssembler:
         for f in self.frames:
             if f.image_path and os.path.exists(f.image_path):
                 try:
-                    return self.src.read_image(f.image_path).shape[:2]
+                    return self.src.read_image_bgr(f.image_path)[0].shape[:2]
                 except BadInput:  # recorded when that frame itself is processed
                     continue
         return None
@@ -316,12 +333,11 @@ class StreamAssembler:
             if imaging.has_distortion(f.distortion):  # the camera's, not the frame's problem: fails the scene
                 raise GwdataError(f"dense depth of a distorted camera ({self.camera}) is not supported", f.depth_path)
             self._depth_stats = lambda raw=raw: depth_quality.dense_stats(raw, o.min_depth, o.max_depth)
-            raw = np.where(np.isfinite(raw) & (raw > 0) & (raw <= o.max_depth), raw, 0).astype(np.float32)
-            return imaging.resample_depth(raw, plan)
+            return imaging.resample_depth(raw, plan, max_depth=o.max_depth)  # masks the raw values it samples
         if not f.lidar:
             missing.append("no depth source")
             return None
-        pts_cam = []
+        clouds = []  # (points in the sensor frame, T_cam_sensor)
         T_world_cam = None if f.T_world_ego is None else f.T_world_ego @ f.T_ego_cam
         for ref in f.lidar:
             if not os.path.exists(ref.path):
@@ -337,11 +353,17 @@ class StreamAssembler:
                 T_cam_sensor = geometry.invert_se3(T_world_cam) @ ref.T_world_ego @ ref.T_ego_sensor
             else:
                 T_cam_sensor = geometry.invert_se3(f.T_ego_cam) @ ref.T_ego_sensor
-            pts_cam.append(geometry.transform_points(T_cam_sensor, pts))
-        pts_cam = np.concatenate(pts_cam) if pts_cam else np.zeros((0, 3))
-        self._depth_stats = lambda: depth_quality.point_stats(pts_cam, plan.K_out, plan.out_hw, o.min_depth,
+            clouds.append((pts, T_cam_sensor))
+
+        def in_camera():
+            return np.concatenate([geometry.transform_points(T, p) for p, T in clouds]) if clouds else np.zeros((0, 3))
+
+        self._depth_stats = lambda: depth_quality.point_stats(in_camera(), plan.K_out, plan.out_hw, o.min_depth,
                                                               o.max_depth)
-        return geometry.project_to_depth(pts_cam, plan.K_out, plan.out_hw, o.min_depth, o.max_depth)
+        if len(clouds) == 1:  # the common case: transform and projection in one pass
+            return geometry.project_to_depth(clouds[0][0], plan.K_out, plan.out_hw, o.min_depth, o.max_depth,
+                                             T_cam_points=clouds[0][1])
+        return geometry.project_to_depth(in_camera(), plan.K_out, plan.out_hw, o.min_depth, o.max_depth)
 
     # ---------------------------------------------------------------- per-clip geometry
 
@@ -356,7 +378,10 @@ class StreamAssembler:
         from the previous one like clip frames; slots after a gap are None."""
         slots, last = [], c
         for _ in range(count):
-            last = None if last is None else next_at_step(self._times, last, TRAJ_STEP_S)
+            if last is not None:  # each clip asks for the same chains (trajectory, agents): look each step up once
+                if last not in self._next_traj:
+                    self._next_traj[last] = next_at_step(self._times, last, TRAJ_STEP_S)
+                last = self._next_traj[last]
             slots.append(last)
         return slots
 

@@ -70,10 +70,14 @@ def depth_member(i: int) -> str:
 
 def encode_depth_png(depth) -> bytes:
     """(H, W) metres -> 16-bit PNG at 1/256 m; non-finite and non-positive values are stored as 0 (unknown)."""
-    d = np.asarray(depth, dtype=np.float64)
-    if np.any(np.isfinite(d) & (d > MAX_STORED_DEPTH + 1e-9)):
+    d = np.asarray(depth)
+    if d.dtype != np.float32:  # float32 stays float32: scaling by 256 and rounding are exact in it
+        d = d.astype(np.float64)
+    above = d > MAX_STORED_DEPTH + 1e-9  # NaN compares False; +inf lands here and is stored as 0
+    if above.any() and np.isfinite(d[above]).any():
         raise ValueError(f"depth above {MAX_STORED_DEPTH:.3f} m cannot be stored; cap it first")
-    q = np.rint(np.where(np.isfinite(d) & (d > 0), d, 0) * DEPTH_SCALE).astype(np.uint16)
+    q = np.where((d > 0) & ~above, d, 0) * DEPTH_SCALE
+    q = np.rint(q, out=q).astype(np.uint16)
     ok, buf = cv2.imencode(".png", q, [cv2.IMWRITE_PNG_COMPRESSION, 3])
     if not ok:
         raise RuntimeError("PNG encoding failed")
@@ -88,8 +92,14 @@ def decode_depth_png(data: bytes) -> np.ndarray:
 
 
 def encode_jpeg(rgb) -> bytes:
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(np.asarray(rgb, np.uint8)[..., ::-1]),
-                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    """(H, W, 3) uint8 RGB -> JPEG bytes at JPEG_QUALITY."""
+    return encode_jpeg_bgr(cv2.cvtColor(np.asarray(rgb, np.uint8), cv2.COLOR_RGB2BGR))
+
+
+def encode_jpeg_bgr(bgr) -> bytes:
+    """(H, W, 3) uint8 BGR (OpenCV's order, as the clip assembly works) -> the same JPEG bytes as encode_jpeg
+    of the RGB image, without a channel swap."""
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return buf.tobytes()

@@ -147,16 +147,28 @@ class Source:
     def read_image(cls, path) -> np.ndarray:
         """RGB uint8 (H, W, 3), contiguous; alpha dropped. Raises BadInput naming the file when it cannot be decoded.
 
+        The public, RGB side of :meth:`read_image_bgr` (the clip assembly works in OpenCV's BGR throughout).
+        """
+        return cv2.cvtColor(cls.read_image_bgr(path)[0], cv2.COLOR_BGR2RGB)
+
+    @classmethod
+    def read_image_bgr(cls, path, reduce: int = 1) -> tuple:
+        """(BGR uint8 (H', W', 3) contiguous, r): the image as OpenCV decodes it, with no channel swap.
+
+        A JPEG is decoded at 1/``reduce`` scale by the decoder's DCT scaling (``reduce`` in 1, 2, 4, 8; see
+        imaging.jpeg_reduction), other formats at full size; ``r`` is the reduction applied (1 or ``reduce``).
         A JPEG without its end-of-image marker is truncated (OpenCV would decode it silently with grey rows).
-        The result is contiguous, not a reversed view: cv2.resize on a negative-stride view is ~4x slower.
+        Raises BadInput naming the file when it cannot be decoded.
         """
         data = read_bytes(path)
-        if data[:2] == b"\xff\xd8" and not data.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9"):
+        is_jpeg = data[:2] == b"\xff\xd8"
+        if is_jpeg and not data.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9"):
             raise BadInput("JPEG is truncated (no end-of-image marker)", path)
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        r = int(reduce) if is_jpeg else 1
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED_COLOR[r])
         if img is None:
             raise BadInput("image is truncated or not a decodable image", path)
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return img, r
 
     @classmethod
     def read_points(cls, path) -> np.ndarray:
@@ -167,6 +179,10 @@ class Source:
     def read_depth(cls, path) -> np.ndarray:
         """(H, W) float32 planar depth in metres, raw (invalid values are masked by the assembly)."""
         raise NotImplementedError(f"{cls.__name__} has no dense-depth reader")
+
+
+_REDUCED_COLOR = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                  8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
 def split_camera_option(value):

@@ -405,19 +405,20 @@ def spacing_note(times_us) -> Optional[str]:
 
 def read_rgb(path) -> np.ndarray:
     """PNG (RGBA or RGB, 8-bit) -> RGB uint8 (H, W, 3); alpha dropped. BadInput naming the file otherwise."""
+    return cv2.cvtColor(read_bgr(path), cv2.COLOR_BGR2RGB)
+
+
+def read_bgr(path) -> np.ndarray:
+    """PNG (gray, RGB or RGBA, 8-bit) -> BGR uint8 (H, W, 3) as OpenCV decodes it; the decoder drops alpha
+    (no separate colour conversion). BadInput naming the file otherwise."""
     data = read_bytes(path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    # IHDR bit depth: IMREAD_COLOR would silently scale a 16-bit PNG to 8 bits
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 24 and data[12:16] == b"IHDR" and data[24] != 8:
+        raise BadInput(f"image is {data[24]}-bit, expected 8-bit", path)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise BadInput("image is truncated or not a decodable image", path)
-    if img.dtype != np.uint8:
-        raise BadInput(f"image is {img.dtype}, expected 8-bit", path)
-    if img.ndim == 2:
-        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-    if img.shape[2] == 4:
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    if img.shape[2] == 3:
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    raise BadInput(f"image has {img.shape[2]} channels", path)
+    return img
 
 
 def read_depth_npz(path) -> np.ndarray:
@@ -496,8 +497,8 @@ class DGPSource(Source):
         return list(self._listed()[1])
 
     @classmethod
-    def read_image(cls, path) -> np.ndarray:
-        return read_rgb(path)
+    def read_image_bgr(cls, path, reduce: int = 1) -> tuple:
+        return read_bgr(path), 1  # PNG: no reduced decode
 
     @classmethod
     def read_depth(cls, path) -> np.ndarray:

@@ -1,0 +1,200 @@
+"""The conversion hot path: reduced JPEG decoding, BGR end to end, fused projection, raw dense-depth masking.
+
+Each fast path is checked against the plain computation it replaces (full decode + area resize, RGB round
+trip, transform then project, mask then resample), so a speed-up cannot silently change the output.
+"""
+
+import cv2
+import numpy as np
+import pytest
+
+from gwdata import clip as clipfmt
+from gwdata import geometry, imaging
+from gwdata.errors import BadInput
+from gwdata.sources.base import Source
+from gwdata.sources.dgp import read_bgr
+
+K_NUS = np.array([[1266.42, 0.0, 816.27], [0.0, 1266.42, 491.51], [0.0, 0.0, 1.0]])
+
+
+def _scene_image(h, w, seed=0):
+    """Textured BGR test image: smooth gradients, sinusoids at several scales and hard-edged boxes."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    img = np.zeros((h, w, 3))
+    for c in range(3):
+        img[..., c] = 110 + 50 * np.sin(x / (23 + 7 * c) + y / 41) + 30 * np.cos(y / (9 + 3 * c) - x / 57)
+    for _ in range(25):
+        x0, y0 = rng.integers(0, w - w // 8), rng.integers(0, h - h // 8)
+        img[y0:y0 + rng.integers(2, h // 8), x0:x0 + rng.integers(2, w // 8)] = rng.integers(0, 255, 3)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _psnr(a, b):
+    return 10 * np.log10(255.0 ** 2 / np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
+
+
+BLOBS = [(400.3, 300.7), (1200.6, 600.2), (800.0, 450.0), (200.2, 150.9), (1400.8, 800.1)]
+
+
+def _blob_image(h, w):
+    """Gaussian blobs (sigma 14 px) centred at sub-pixel BLOBS positions, BGR uint8."""
+    y, x = np.mgrid[0:h, 0:w]
+    g = sum(250 * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * 14.0 ** 2)) for cx, cy in BLOBS)
+    return np.repeat(g[..., None], 3, axis=2).astype(np.uint8)
+
+
+def _blob_error(img, plan):
+    """Mean (x, y) offset in output pixels of the blobs' centroids from where the plan maps their centres."""
+    x0, y0, wc, hc = plan.crop
+    H, W = plan.out_hw
+    g = img[..., 0].astype(np.float64)
+    err = []
+    for cx, cy in BLOBS:
+        px, py = (cx - x0 + 0.5) * W / wc - 0.5, (cy - y0 + 0.5) * H / hc - 0.5
+        xi, yi, R = int(round(px)), int(round(py)), 6
+        win = g[yi - R:yi + R + 1, xi - R:xi + R + 1]
+        win = win - win.min()
+        yy, xx = np.mgrid[yi - R:yi + R + 1, xi - R:xi + R + 1]
+        err.append(((win * xx).sum() / win.sum() - px, (win * yy).sum() / win.sum() - py))
+    return np.abs(np.mean(err, axis=0))
+
+
+@pytest.fixture(scope="module")
+def nus_jpeg(tmp_path_factory):
+    path = tmp_path_factory.mktemp("hot") / "frame.jpg"
+    ok, buf = cv2.imencode(".jpg", _scene_image(900, 1600), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    path.write_bytes(buf.tobytes())
+    return path
+
+
+@pytest.fixture(scope="module")
+def blob_jpeg(tmp_path_factory):
+    path = tmp_path_factory.mktemp("hot") / "blobs.jpg"
+    ok, buf = cv2.imencode(".jpg", _blob_image(900, 1600), [cv2.IMWRITE_JPEG_QUALITY, 98])
+    path.write_bytes(buf.tobytes())
+    return path
+
+
+def test_jpeg_reduction_leaves_a_downscale():
+    assert imaging.jpeg_reduction((900, 1600), imaging.plan_output(K_NUS, (900, 1600), width=518)) == 2
+    assert imaging.jpeg_reduction((900, 1600), imaging.plan_output(K_NUS, (900, 1600), width=224)) == 4
+    assert imaging.jpeg_reduction((900, 1600), imaging.plan_output(K_NUS, (900, 1600), width=1000)) == 1
+    assert imaging.jpeg_reduction((900, 1600), imaging.plan_output(K_NUS, (900, 1600), native=True)) == 1
+    for width in (100, 224, 300, 518, 700):
+        plan = imaging.plan_output(K_NUS, (900, 1600), width=width)
+        r = imaging.jpeg_reduction((900, 1600), plan)
+        x0, y0, wc, hc = plan.crop
+        assert wc / r >= plan.out_hw[1] and hc / r >= plan.out_hw[0]  # never an upscale after the reduction
+        assert r == 8 or wc / (2 * r) < plan.out_hw[1] or hc / (2 * r) < plan.out_hw[0]  # the largest such r
+    assert imaging.reduced_hw((900, 1600), 4) == (225, 400)
+    assert imaging.reduced_hw((1081, 1921), 2) == (541, 961)  # libjpeg rounds up
+
+
+@pytest.mark.parametrize("width", [518, 300, 224])
+def test_reduced_decode_matches_full_decode(nus_jpeg, blob_jpeg, width):
+    plan = imaging.plan_output(K_NUS, (900, 1600), width=width)
+    full, r1 = Source.read_image_bgr(nus_jpeg)
+    ref = imaging.resample_image(full, plan)
+    r = imaging.jpeg_reduction((900, 1600), plan)
+    small, applied = Source.read_image_bgr(nus_jpeg, r)
+    assert r1 == 1 and applied == r > 1 and small.shape[:2] == imaging.reduced_hw((900, 1600), r)
+    out = imaging.resample_image(small, plan, reduce=r)
+    assert out.shape == ref.shape and out.flags.c_contiguous
+    # closer to the full-resolution result than the stored JPEG q95 round trip is, and on the same pixel grid
+    q95 = cv2.imdecode(np.frombuffer(clipfmt.encode_jpeg_bgr(ref), np.uint8), cv2.IMREAD_COLOR)
+    assert _psnr(ref, out) > 38.0
+    assert _psnr(ref, out) > _psnr(ref, q95) - 1.0
+    # the same output grid: sub-pixel blob centres land where the plan maps them, at full and reduced scale
+    full_b = imaging.resample_image(Source.read_image_bgr(blob_jpeg)[0], plan)
+    red_b = imaging.resample_image(Source.read_image_bgr(blob_jpeg, r)[0], plan, reduce=r)
+    assert np.all(_blob_error(full_b, plan) < 0.05) and np.all(_blob_error(red_b, plan) < 0.05)
+
+
+def test_reduced_undistortion_matches_full(nus_jpeg, blob_jpeg):
+    dist = np.array([-0.12, 0.05, 0.001, -0.0005, 0.0])
+    plan = imaging.plan_output(K_NUS, (900, 1600), width=518)
+    full, _ = Source.read_image_bgr(nus_jpeg)
+    small, r = Source.read_image_bgr(nus_jpeg, 2)
+    und = imaging.Undistorter()
+    ref, out = und(full, K_NUS, dist, plan), und(small, K_NUS, dist, plan, reduce=r)
+    inner = (slice(20, -20), slice(20, -20))  # the border falls outside the distorted image either way
+    assert _psnr(ref[inner], out[inner]) > 38.0
+    full_b, red_b = Source.read_image_bgr(blob_jpeg)[0], Source.read_image_bgr(blob_jpeg, r)[0]
+    und = imaging.Undistorter()
+    # the blobs move under undistortion, but to the same place from either scale (whole-image centroid)
+    a, b = und(full_b, K_NUS, dist, plan), und(red_b, K_NUS, dist, plan, reduce=r)
+    ga, gb = a[..., 0].astype(np.float64), b[..., 0].astype(np.float64)
+    yy, xx = np.mgrid[0:a.shape[0], 0:a.shape[1]]
+    ca = np.array([(ga * xx).sum(), (ga * yy).sum()]) / ga.sum()
+    cb = np.array([(gb * xx).sum(), (gb * yy).sum()]) / gb.sum()
+    assert np.all(np.abs(ca - cb) < 0.05)
+
+
+def test_read_image_is_the_rgb_side_of_read_image_bgr(nus_jpeg, tmp_path):
+    bgr, r = Source.read_image_bgr(nus_jpeg)
+    rgb = Source.read_image(nus_jpeg)
+    assert r == 1 and rgb.flags.c_contiguous and np.array_equal(rgb, bgr[..., ::-1])
+    png = tmp_path / "a.png"
+    png.write_bytes(cv2.imencode(".png", bgr[:64, :80])[1].tobytes())
+    img, r = Source.read_image_bgr(png, 4)  # only JPEGs reduce
+    assert r == 1 and img.shape == (64, 80, 3)
+    assert clipfmt.encode_jpeg_bgr(bgr[:64, :80]) == clipfmt.encode_jpeg(rgb[:64, :80])
+
+
+def test_dgp_png_reader_drops_alpha_in_the_decoder(tmp_path):
+    bgra = np.dstack([_scene_image(48, 64, 1), np.full((48, 64), 77, np.uint8)])
+    p = tmp_path / "rgba.png"
+    p.write_bytes(cv2.imencode(".png", bgra)[1].tobytes())
+    assert np.array_equal(read_bgr(p), bgra[..., :3])
+    g = tmp_path / "gray.png"
+    g.write_bytes(cv2.imencode(".png", bgra[..., 0])[1].tobytes())
+    assert np.array_equal(read_bgr(g), np.repeat(bgra[..., :1], 3, axis=2))
+    d = tmp_path / "deep.png"
+    d.write_bytes(cv2.imencode(".png", np.zeros((8, 8, 3), np.uint16))[1].tobytes())
+    with pytest.raises(BadInput, match="16-bit"):
+        read_bgr(d)
+
+
+def test_fused_projection_equals_transform_then_project():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([-40, -40, -3], [80, 40, 5], (20000, 3))
+    pts[:5] = [[np.nan, 0, 1], [0, np.inf, 0], [1e3, 0, 0], [-np.inf, 1, 1], [5, 0, np.nan]]
+    T = geometry.make_se3(geometry.quat_wxyz_to_matrix([0.5, -0.5, 0.5, -0.5]), [0.2, 1.5, -0.4])  # FLU -> cam
+    plan = imaging.plan_output(K_NUS, (900, 1600), width=518)
+    finite = np.isfinite(pts).all(axis=1)
+    ref = geometry.project_to_depth(geometry.transform_points(T, pts[finite]), plan.K_out, plan.out_hw, 1.0, 80.0)
+    with np.errstate(all="raise"):  # dropping non-finite points raises no floating-point warning
+        fused = geometry.project_to_depth(pts, plan.K_out, plan.out_hw, 1.0, 80.0, T_cam_points=T)
+    assert np.count_nonzero(ref) > 1000 and np.array_equal(ref, fused)
+
+
+def test_raw_depth_masking_equals_masking_first():
+    rng = np.random.default_rng(5)
+    raw = rng.uniform(0.5, 300, (120, 160)).astype(np.float32)
+    raw[rng.random(raw.shape) < 0.05] = np.nan
+    raw[rng.random(raw.shape) < 0.05] = np.inf
+    raw[rng.random(raw.shape) < 0.05] = -2
+    raw[40:60, 50:90] = 7.0  # a flat patch: bilinear inside
+    K = np.array([[120.0, 0, 79.3], [0, 120.0, 60.2], [0, 0, 1]])
+    masked = np.where(np.isfinite(raw) & (raw > 0) & (raw <= 150), raw, 0).astype(np.float32)
+    before = raw.copy()
+    for plan in (imaging.plan_output(K, raw.shape, width=112), imaging.plan_output(K, raw.shape, native=True),
+                 imaging.plan_output(K, raw.shape, size=(224, 126))):
+        a = imaging.resample_depth(masked, plan)
+        b = imaging.resample_depth(raw, plan, max_depth=150)
+        assert a.dtype == b.dtype == np.float32 and np.array_equal(a, b)
+    np.testing.assert_array_equal(raw, before)  # the input is never modified
+
+
+def test_depth_png_bytes_do_not_depend_on_the_input_dtype():
+    rng = np.random.default_rng(7)
+    d = rng.uniform(0, 200, (30, 40)).astype(np.float32)
+    d[0, :4] = [np.nan, np.inf, -1, 0]
+    assert clipfmt.encode_depth_png(d) == clipfmt.encode_depth_png(d.astype(np.float64))
+    back = clipfmt.decode_depth_png(clipfmt.encode_depth_png(d))
+    ok = np.isfinite(d) & (d > 0)
+    assert np.all(back[~ok] == 0)
+    assert np.max(np.abs(back[ok] - d[ok])) <= clipfmt.DEPTH_TOLERANCE_M + 1e-6
+    with pytest.raises(ValueError, match="cannot be stored"):
+        clipfmt.encode_depth_png(np.full((2, 2), 300.0, np.float32))
