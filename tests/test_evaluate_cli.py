@@ -8,14 +8,14 @@ from click.testing import CliRunner
 
 from gwdata.commands import cli
 
-# trained as the world stage (no trajectory filter, so any source trains it); evaluated with the stage-3 forward,
-# which adds the tiny config's planner, so every metric group is exercised
-STAGE = "2-world"
+# GeoWorldAD's joint stage: world model and planner, so every metric group is measured
+STAGE = "3"
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tiny_mix, tmp_path_factory):
-    """A tiny run of 2 steps on the tiny mix's OpenScene clips."""
+    """A tiny stage-3 run of 2 steps on the tiny mix's OpenScene clips (planning stages train on clips with a
+    trajectory, which the dense-depth sources lack)."""
     from gwmodel.train.command import resolve_config
     from gwmodel.train.trainer import TrainSpec, train
 
@@ -30,7 +30,7 @@ def tiny_run(tiny_mix, tmp_path_factory):
 def test_evaluate_writes_metrics_json_and_markdown(tiny_run, tiny_mix, tmp_path):
     out = tmp_path / "eval"
     r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", str(tiny_run), "--data", str(tiny_mix.mix),
-                                 "--out", str(out), "--clips", "2", "--stage", "3", "--no-progress"], obj={})
+                                 "--out", str(out), "--clips", "2", "--no-progress"], obj={})
     assert r.exit_code == 0, r.output
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["stage"] == "3" and doc["step"] == 2
