@@ -106,3 +106,20 @@ def test_mask_matches_the_undistorter_remap():
     assert white_outside.sum() < 0.01 * (~mask).sum()
     assert not (white_outside & ~cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)).any()
     assert undistorted_region.share(mask) == round(float(mask.mean()), 6)
+
+
+def test_mask_of_an_image_decoded_at_reduced_scale():
+    """A JPEG decoded at 1/2 scale covers (r - 1) / 2 native pixels less at each border: the mask shrinks to match
+    a remap into the reduced image (native x -> (x + 0.5) / r - 0.5)."""
+    plan = imaging.plan_output(K, NATIVE_HW, size=SIZE)
+    r = 2
+    half = np.full((NATIVE_HW[0] // r, NATIVE_HW[1] // r), 255, np.uint8)
+    K_out = plan.K_out
+    mx, my = cv2.initUndistortRectifyMap(K, PINCUSHION, None, K_out, SIZE, cv2.CV_32FC1)
+    out = cv2.remap(half, (mx + 0.5) / r - 0.5, (my + 0.5) / r - 0.5, cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT)
+    mask = undistorted_region.valid_mask(K, PINCUSHION, plan, NATIVE_HW, oversample=1.0, reduce=r)
+    full = undistorted_region.valid_mask(K, PINCUSHION, plan, NATIVE_HW, oversample=1.0)
+    assert mask.sum() < full.sum() and not (mask & ~full).any()
+    assert (out[mask] == 255).all()  # nothing black blended in where the mask says valid
+    assert (out[~mask] < 255).mean() > 0.99
