@@ -299,8 +299,8 @@ def estimate(acc: AlignmentAccumulator, th, seed: int = 0) -> AlignmentEstimate:
         curve_zoom=curve[i0[0], i0[1], :].tolist(), curve_time=tcurve.tolist())
 
 
-def verdict(est: AlignmentEstimate, th):
-    """(status, reason) of one scene/camera estimate."""
+def verdict(est: AlignmentEstimate, th, width: int):
+    """(status, reason) of one scene/camera estimate for images ``width`` pixels wide."""
     from .findings import FAIL, PASS, WARN
     where = (f"time offset {1000 * est.time_offset:+.1f} ms [95% CI {1000 * est.time_ci[0]:+.1f}, "
              f"{1000 * est.time_ci[1]:+.1f}], shift ({est.shift[0]:+.2f}, {est.shift[1]:+.2f}) px, zoom "
@@ -308,6 +308,9 @@ def verdict(est: AlignmentEstimate, th):
              f"over {est.points} edge points in {est.frames} frames")
     if est.points < th.align_min_edge_points:
         return WARN, f"too few depth-edge points for a verdict ({where})"
+    if width < th.align_min_width_px:
+        return WARN, f"images {width} px wide are too small for a sub-pixel verdict ({where})"
+    zoom_max = th.align_zoom_max_px / (width / 2)
     if est.contrast < th.align_min_contrast:
         return FAIL, f"depth edges do not follow image edges ({where})"
 
@@ -325,7 +328,7 @@ def verdict(est: AlignmentEstimate, th):
             bad.append("best shift/zoom at the edge of the searched range")
         bad += [name for name, v, ci, lim in (("x shift", est.shift[0], est.shift_ci[0], th.align_shift_max_px),
                                               ("y shift", est.shift[1], est.shift_ci[1], th.align_shift_max_px),
-                                              ("zoom", est.zoom, est.zoom_ci, th.align_zoom_max))
+                                              ("zoom", est.zoom, est.zoom_ci, zoom_max))
                 if off(v, ci, lim)]
     if bad:
         return FAIL, f"depth is misaligned with the image: {', '.join(bad)} ({where})"
@@ -333,7 +336,7 @@ def verdict(est: AlignmentEstimate, th):
     close = abs(est.time_offset) > near * th.align_time_max_s or est.contrast < th.align_min_contrast / near
     if th.align_judge_shift_zoom:
         close |= (abs(est.shift[0]) > near * th.align_shift_max_px or abs(est.shift[1]) > near * th.align_shift_max_px
-                  or abs(est.zoom) > near * th.align_zoom_max)
+                  or abs(est.zoom) > near * zoom_max)
     if close:
         return WARN, f"alignment near a threshold ({where})"
     return PASS, where

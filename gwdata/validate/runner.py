@@ -200,6 +200,11 @@ def validate_source(src: Source, clips=None, seed: int = 0, workers: int = 1, pr
         for s in sorted(set(shard_col) - listed):
             result.checks["integrity.shards"].add(s, FAIL, reason=f"the index names shard {s}, the manifest "
                                                                   "does not list it")
+    failed = src.manifest.get("failed_scenes") or []
+    if failed:  # data that never became clips is data flagged unavailable
+        result.checks["schema.availability"].add(
+            "manifest", WARN, reason=f"{len(failed)} scene(s) failed to convert and hold no clips (e.g. "
+                                     f"{failed[0]}; see failures.jsonl)")
     jobs = _chunks(src, indices, workers)
     with tqdm(total=int(indices.size), unit="clip", desc=f"{src.name}: checking", disable=not progress,
               dynamic_ncols=True, leave=False) as bar:
@@ -213,10 +218,12 @@ def validate_source(src: Source, clips=None, seed: int = 0, workers: int = 1, pr
 
 def _alignment_verdicts(src: Source, th):
     chk = src.result.checks["geometry.alignment"]
+    widths = {f[4][1] for f in src.result.formats}
+    width = min(widths) if widths else 0
     for stream in sorted(src.result.align):
         est = alignment.estimate(src.result.align[stream], th)
         src.alignment[stream] = est
-        st, reason = alignment.verdict(est, th)
+        st, reason = alignment.verdict(est, th, width)
         chk.add(stream, st, est.contrast if est.points >= th.align_min_edge_points else None, reason)
 
 

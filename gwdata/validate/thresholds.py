@@ -73,7 +73,9 @@ class Thresholds:
     align_min_edge_points: int = 300         # fewer depth-edge points in a scene/camera: no verdict (warning)
     align_min_contrast: float = 1.15         # edge score at the best alignment (1.0 = edges land at random)
     align_shift_max_px: float = 1.0          # |estimated shift| beyond this, with a CI excluding 0, fails
-    align_zoom_max: float = 0.006            # |estimated zoom| beyond this (0.6 %), with a CI excluding 0, fails
+    align_zoom_max_px: float = 1.5           # |zoom| x W / 2 (displacement at the image border) beyond this fails
+    align_min_width_px: int = 200            # narrower images get the estimates but no verdict (sub-pixel effects
+                                             # of exact pixel-centre sampling dominate there)
     align_shift_grid_px: int = 3             # searched shifts: -3 .. 3 px in x (and y where estimated)
     align_estimate_y: bool = False           # lidar: scan-line edges are vertical structures, blind to y shifts
     align_zoom_grid: tuple = (-0.04, 0.04, 0.005)  # searched zooms (start, stop, step)
@@ -100,7 +102,7 @@ _DENSE = replace(
     align_min_edge_points=500,
     align_min_contrast=1.3,
     align_shift_max_px=0.5,
-    align_zoom_max=0.004,
+    align_zoom_max_px=0.75,
     align_estimate_y=True,
     align_time_max_s=0.010,
     align_judge_shift_zoom=True,
