@@ -12,6 +12,17 @@ from gwdata.commands import cli
 STAGE = "3"
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # two cores shared by many test processes: one intra-op thread is faster here
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tiny_mix, tmp_path_factory):
     """A tiny stage-3 run of 2 steps on the tiny mix's OpenScene clips (planning stages train on clips with a
