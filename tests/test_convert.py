@@ -23,6 +23,7 @@ from gwdata.manifest import merge_manifests
 from gwdata.synth import nuscenes_cameras
 from tests import toy_source  # noqa: F401  (registers the toy source)
 from tests.toy_source import write_toy_scene
+from tests.world_truth import trajectory_truth
 
 REPO = Path(__file__).resolve().parents[1]
 OPTS = ClipOptions(width=112)
@@ -95,9 +96,8 @@ def test_converts_with_workers_and_matches_truth(converted, world, camera):
         assert m["available"]["trajectory"] == first
         if first:
             n_traj += 1
-            fut = world.T_world_ego(t[3] + 0.5 * np.arange(1, 9))
-            np.testing.assert_allclose(c["trajectory"], geometry.trajectory_from_poses(fut, T_world_ego[3]),
-                                       atol=1e-4)
+            truth = trajectory_truth(world, t[3], t[3] + 0.5 * np.arange(1, 9))  # the World's closed form
+            np.testing.assert_allclose(c["trajectory"], truth, atol=1e-4)
         else:
             assert np.isnan(c["trajectory"]).all()
         st = world.ego_state(t[3])
