@@ -20,7 +20,7 @@ from gwdata.assembly import SKIP_OBSERVED_MISSING, ClipOptions
 from gwdata.convert import convert
 from gwdata.sources import dgp, register
 from gwdata.sources.base import FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo
-from gwdata.synth.dgp_writer import write_paralleldomain
+from gwdata.synth.dgp_writer import write_paralleldomain, write_realdrivesim
 
 MM = 1000.0
 PARTIAL, ALL_MM = "scene_000000", "scene_000001"
@@ -91,6 +91,16 @@ def test_dense_millimetre_scene_is_an_error_naming_the_median(pd_mm):
         medians.append(np.median(raw[np.isfinite(raw) & (raw > 0)]))
     assert float(m.group(1)) == pytest.approx(np.median(medians), rel=0.02)
     assert not [c for c in _clips(out) if c["meta"]["scene"] == ALL_MM]
+
+
+def test_realdrivesim_millimetre_scene_is_an_error(world, tmp_path):
+    root = str(tmp_path / "raw")
+    write_realdrivesim(root, world, scale=0.0625, scenes=[{"name": "scene_000001", "n_frames": 4, "depth_scale": MM}])
+    out = tmp_path / "out"
+    summary = convert("realdrivesim", root, out, ClipOptions(native_res=True, **OPTS), {"cameras": None},
+                      workers=1, progress=False, echo=lambda *_: None)
+    (err,) = _failures(out)
+    assert summary.failed == 1 and err["kind"] == "error" and "depth looks like millimetres: median" in err["error"]
 
 
 # ------------------------------------------------------------------------------------------------ LiDAR
