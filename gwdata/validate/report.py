@@ -143,8 +143,7 @@ def contact_sheet(clip) -> str:
     cols = min(F, 4)
     rows = int(math.ceil(F / cols))
     H, W = meta["image_hw"]
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * cols / W * H * rows / cols * cols / 1.0 + 0.6 * rows),
-                             squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, (3.2 * H / W + 0.35) * rows + 0.3), squeeze=False)
     d_all = clip["depth"][clip["depth"] > 0]
     vmax = float(np.percentile(d_all, 95)) if d_all.size else 1.0
     for k in range(rows * cols):
@@ -215,13 +214,17 @@ def alignment_curves(src, max_streams: int = 6) -> str:
     import matplotlib.pyplot as plt
     th = thresholds_for(src.depth_kind)
     shifts, _, zooms = alignment.grid(th)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3))
+    times = alignment.time_grid(th)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3))
     for stream in list(src.alignment)[:max_streams]:
         e = src.alignment[stream]
         axes[0].plot(shifts, e.curve_shift_x, "o-", ms=3, label=stream)
         axes[1].plot(zooms * 100, e.curve_zoom, "o-", ms=3, label=stream)
+        if e.time_points:
+            axes[2].plot(times * 1000, e.curve_time, "o-", ms=2, label=stream)
     axes[0].set_xlabel("x shift of the depth (px)")
     axes[1].set_xlabel("zoom of the depth (%)")
+    axes[2].set_xlabel("depth taken after the image (ms, through the clip's motion)")
     for ax in axes:
         ax.axvline(0, color="k", lw=0.5)
         ax.set_ylabel("edge score (1 = random)")
