@@ -212,23 +212,26 @@ def wrap_angle(a: Tensor) -> Tensor:
     return torch.atan2(torch.sin(a), torch.cos(a))
 
 
-def proposal_l1(proposals: Tensor, gt: Tensor) -> Tensor:
-    """(B, R, T, 3), (B, T, 3) -> (B, R) mean L1 over waypoints and (x, y, heading); heading differences wrap."""
+def proposal_l1(proposals: Tensor, gt: Tensor, xy_scale: float = 1.0) -> Tensor:
+    """(B, R, T, 3), (B, T, 3) -> (B, R) mean L1 over waypoints and (x, y, heading); x, y differences are
+    multiplied by ``xy_scale`` (the heads' unit), heading differences wrap to (-pi, pi]."""
     d = proposals - gt[:, None]
-    d = torch.cat([d[..., :2], wrap_angle(d[..., 2:])], dim=-1)
+    d = torch.cat([d[..., :2] * xy_scale, wrap_angle(d[..., 2:])], dim=-1)
     return d.abs().mean(dim=(-1, -2))
 
 
 def trajectory_loss(trajectories: List[Tensor], gt: Tensor, valid: Tensor, cfg: GeoWorldADConfig) -> Tensor:
     """Per planner stage j of N: mean over valid clips of min_r L1(P_r^(j), gt), weighted
-    traj_decay^(N-1-j) and summed (earlier stages exponentially down-weighted)."""
+    traj_decay^(N-1-j) and summed (earlier stages exponentially down-weighted). Positions compare in the heads'
+    unit (metres x heads.geometry_scale), like the rest of the geometry."""
     if not bool(valid.any()):
         return _zero(*trajectories)
     g = gt[valid]
     N = len(trajectories)
     total = 0.0
     for j, t in enumerate(trajectories):
-        total = total + cfg.loss.traj_decay ** (N - 1 - j) * proposal_l1(t[valid], g).min(dim=1).values.mean()
+        l1 = proposal_l1(t[valid], g, cfg.heads.geometry_scale)
+        total = total + cfg.loss.traj_decay ** (N - 1 - j) * l1.min(dim=1).values.mean()
     return total
 
 
@@ -303,7 +306,7 @@ def compute_losses(out: dict, batch: dict, cfg: GeoWorldADConfig, stage: str,
             if bool(traj_ok.any()):
                 with torch.no_grad():
                     final = out["trajectory"][traj_ok]
-                    best = proposal_l1(final, gt_safe[traj_ok]).argmin(dim=1)
+                    best = proposal_l1(final, gt_safe[traj_ok], cfg.heads.geometry_scale).argmin(dim=1)
                     chosen = final[torch.arange(final.shape[0], device=device), best]
                     errors["traj_l1"] = float((chosen[..., :2] - gt_safe[traj_ok][..., :2]).abs().mean())
             else:

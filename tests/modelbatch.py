@@ -28,7 +28,7 @@ def make_batch(n_clips: int = 2, hw=(56, 112), n_obs: int = 4, n_fut: int = 4, s
     clips = []
     for c in range(n_clips):
         speed = 2.0 + 4.0 * c / max(1, n_clips - 1) + rng.uniform(0, 0.5)
-        wall0 = 14.0 + 3.0 * c
+        wall0 = 30.0 + 5.0 * c
         yaw_rate = 0.05 * (c % 3 - 1)
         depth = np.zeros((F, H, W), np.float32)
         images = np.zeros((F, H, W, 3), np.uint8)
@@ -38,7 +38,7 @@ def make_batch(n_clips: int = 2, hw=(56, 112), n_obs: int = 4, n_fut: int = 4, s
             ground = np.where(below, 1.5 * f / np.maximum(v - K[1, 2], 1e-3), np.inf)
             d = np.minimum(ground, wall).astype(np.float32)
             depth[t] = d
-            shade = np.clip(255 * (1 - d / 25.0), 0, 255)
+            shade = np.clip(255 * (1 - d / 50.0), 0, 255)
             images[t, ..., 0] = shade.astype(np.uint8)
             images[t, ..., 1] = (127 + 100 * np.sin(u / 6.0 + t)).astype(np.uint8)
             images[t, ..., 2] = np.where(ground < wall, 200, 40).astype(np.uint8)

@@ -6,7 +6,8 @@ then - in GeoWorldAD - one future stage attending to the latent future tokens Q_
 future stage starts at exactly zero, so at initialisation GeoWorldAD plans exactly like GeoAD.
 
 After every stage one shared MLP decodes each query into (x, y, theta) in the current ego frame (FLU, metres,
-NAVSIM convention), theta = pi * tanh(.). The scorer mean-pools each final proposal over its waypoints and maps it
+NAVSIM convention), theta = pi * tanh(.); x and y come out in the heads' geometry unit (heads.geometry_scale)
+and are returned in metres. The scorer mean-pools each final proposal over its waypoints and maps it
 to one logit.
 """
 
@@ -23,10 +24,13 @@ from .layers import Mlp, QueryBlock
 
 class ActionModel(nn.Module):
     def __init__(self, geo_dim: int, dim: int, num_proposals: int = 64, num_waypoints: int = 8, num_heads: int = 16,
-                 mlp_ratio: float = 4.0, num_stages: int = 4, future_stage: bool = True):
+                 mlp_ratio: float = 4.0, num_stages: int = 4, future_stage: bool = True, xy_unit: float = 1.0):
         super().__init__()
+        self.xy_unit = xy_unit  # metres per decoder output unit (1 / heads.geometry_scale)
         self.R, self.T, self.dim = num_proposals, num_waypoints, dim
-        self.queries = nn.Parameter(torch.randn(num_proposals, num_waypoints, dim) * 0.02)
+        # unit-variance queries (DETR-style embeddings): waypoints and proposals must differ from the start, or
+        # the shared decoder maps all T_p waypoints of a proposal to nearly the same point for many steps
+        self.queries = nn.Parameter(torch.randn(num_proposals, num_waypoints, dim))
         self.geo_proj = nn.ModuleList([nn.Sequential(nn.LayerNorm(geo_dim), nn.Linear(geo_dim, dim))
                                        for _ in range(num_stages)])
         self.present_stages = nn.ModuleList([QueryBlock(dim, dim, num_heads, mlp_ratio) for _ in range(num_stages)])
@@ -35,9 +39,9 @@ class ActionModel(nn.Module):
         self.score_head = Mlp(dim, dim, 1)
 
     def decode(self, q: Tensor) -> Tensor:
-        """(B, R*T_p, d) -> (B, R, T_p, 3) as (x, y, theta), theta in (-pi, pi)."""
+        """(B, R*T_p, d) -> (B, R, T_p, 3) as (x, y, theta): metres, theta in (-pi, pi)."""
         out = self.decoder(q).reshape(q.shape[0], self.R, self.T, 3)
-        return torch.cat([out[..., :2], math.pi * torch.tanh(out[..., 2:])], dim=-1)
+        return torch.cat([out[..., :2] * self.xy_unit, math.pi * torch.tanh(out[..., 2:])], dim=-1)
 
     def forward(self, geo_layers: List[Tensor], ego: Tensor, q_fut: Optional[Tensor] = None) -> dict:
         """geo_layers: per stage the current frame's tokens (B, P, geo_dim); ego: (B, E, d);
@@ -45,7 +49,7 @@ class ActionModel(nn.Module):
 
         Returns {"trajectories": list over stages of (B, R, T_p, 3), "scores": (B, R) logits}."""
         B = ego.shape[0]
-        q = self.queries.reshape(1, self.R * self.T, self.dim).expand(B, -1, -1)
+        q = self.queries.reshape(1, self.R * self.T, self.dim) + ego.mean(dim=1, keepdim=True)
         trajs = []
         for l, g in enumerate(geo_layers):
             q = self.present_stages[l](q, torch.cat([self.geo_proj[l](g), ego], dim=1))

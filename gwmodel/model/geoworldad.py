@@ -74,7 +74,8 @@ class GeoWorldAD(nn.Module):
                                               num_stages=len(self.layer_idx)) if w.enabled else None
         self.action_model = ActionModel(2 * C, a.width, a.num_proposals, a.num_waypoints, a.num_heads, a.mlp_ratio,
                                         num_stages=len(self.layer_idx),
-                                        future_stage=w.enabled) if a.enabled else None
+                                        future_stage=w.enabled,
+                                        xy_unit=1.0 / h.geometry_scale) if a.enabled else None
 
     # ------------------------------------------------------------------------------------------------------------
     @staticmethod

@@ -40,7 +40,11 @@ class EgoEncoder(nn.Module):
 
 
 class FutureDecoder(nn.Module):
-    """Ĝ = G + CrossAttn(norm G, norm Q^k); Ĝ = Ĝ + FFN(norm Ĝ). G: (N, P, geo_dim); Q^k: (N, M, dim)."""
+    """Ĝ = G + CrossAttn(norm G, norm Q^k); Ĝ = Ĝ + FFN(norm Ĝ). G: (N, P, geo_dim); Q^k: (N, M, dim).
+
+    Both branches' output projections start at zero, so an untrained world model predicts "the scene stays
+    as it is" (Ĝ = G) and learns the change; future depth then improves with the present depth from the start.
+    """
 
     def __init__(self, geo_dim: int, dim: int, num_heads: int, mlp_ratio: float):
         super().__init__()
@@ -49,6 +53,9 @@ class FutureDecoder(nn.Module):
         self.cross_attn = CrossAttention(geo_dim, dim, num_heads)
         self.norm_mlp = nn.LayerNorm(geo_dim)
         self.mlp = Mlp(geo_dim, max(1, int(geo_dim * mlp_ratio)))
+        for lin in (self.cross_attn.proj, self.mlp.fc2):
+            nn.init.zeros_(lin.weight)
+            nn.init.zeros_(lin.bias)
 
     def forward(self, geo: Tensor, latents: Tensor) -> Tensor:
         x = geo + self.cross_attn(self.norm_q(geo), self.norm_ctx(latents))
@@ -61,8 +68,9 @@ class GeometryWorldModel(nn.Module):
                  num_stages: int = 4):
         super().__init__()
         self.K, self.M, self.dim = num_chunks, num_latents, dim
-        self.latents = nn.Parameter(torch.randn(num_chunks, num_latents, dim) * 0.02)
-        self.chunk_embed = nn.Parameter(torch.randn(num_chunks, 1, dim) * 0.02)
+        # unit-variance embeddings so that chunks (future horizons) and latents are distinct from the start
+        self.latents = nn.Parameter(torch.randn(num_chunks, num_latents, dim))
+        self.chunk_embed = nn.Parameter(torch.randn(num_chunks, 1, dim))
         self.geo_proj = nn.ModuleList([nn.Sequential(nn.LayerNorm(geo_dim), nn.Linear(geo_dim, dim))
                                        for _ in range(num_stages)])
         self.aggregate = nn.ModuleList([QueryBlock(dim, dim, num_heads, mlp_ratio, self_attn=False)
