@@ -485,14 +485,18 @@ def _run_jobs(jobs, workers, progress, summary, done):
     bar = tqdm(total=len(jobs), unit="scene", disable=not progress, dynamic_ncols=True)
     t0 = time.monotonic()
 
+    clips = [sum(r["clips"] for r in done.values() if r)]  # a running total: no pass over every scene per update
+
     def account(rec):
         if rec["status"] in ("done", "skipped", "empty"):
+            old = done.get(rec["scene"])
+            clips[0] += rec["clips"] - (old["clips"] if old else 0)
             done[rec["scene"]] = rec
             summary.converted += rec["status"] == "done"
             summary.frames += rec.get("frames", 0)
         bar.update(1)
         rate = summary.frames / max(time.monotonic() - t0, 1e-9)
-        bar.set_postfix(clips=sum(r["clips"] for r in done.values() if r), frames_s=f"{rate:.1f}")
+        bar.set_postfix(clips=clips[0], frames_s=f"{rate:.1f}")
 
     pool = None
     try:

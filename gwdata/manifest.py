@@ -33,7 +33,7 @@ MANIFEST_SCHEMA = "gwdata.manifest/2"
 V1_MANIFEST_SCHEMA = "gwdata.manifest/1"
 MANIFEST_NAME = "manifest.json"
 INDEX_NAME = "index.parquet"
-ROW_GROUP_ROWS = 16384  # index rows held in memory before a row group is written
+ROW_GROUP_ROWS = 4096  # index rows held in memory before a row group is written (a few MB)
 
 INDEX_SCHEMA = pa.schema([
     ("key", pa.string()),
