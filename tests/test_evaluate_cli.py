@@ -80,6 +80,9 @@ def test_evaluate_refuses_bad_input_in_one_line(tiny_run, tiny_mix, tmp_path):
                             "--out", str(tmp_path / "e")], obj={})
     assert r.exit_code == 2 and "no such dataset folder or mix manifest" in r.output
     assert len(r.output.strip().splitlines()) == 1
+    r = runner.invoke(cli, ["evaluate", "--checkpoint", str(tiny_run), "--data", str(tiny_mix.mix),
+                            "--out", str(tmp_path / "e"), "--device", "nonsense"], obj={})
+    assert r.exit_code == 2 and "--device 'nonsense'" in r.output
 
 
 def test_stage1_forward_on_one_dataset_folder(tiny_run, tiny_mix, tmp_path):

@@ -53,6 +53,8 @@ def evaluate(checkpoint, data, out, clips, stage, batch_size, device, no_progres
         torch_device = torch.device(device)
     except RuntimeError as e:
         raise GwdataError(f"--device {device!r}: {e}") from None
+    if torch_device.type == "cuda" and not torch.cuda.is_available():
+        raise GwdataError(f"--device {device!r}: CUDA is not available on this machine")
     model, cfg = load_model_from(ck, device=torch_device)
     stage = stage or str(state.get("stage", "1"))
     if stage in runner.WORLD_STAGES and not cfg.world.enabled:
