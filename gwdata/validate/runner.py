@@ -208,9 +208,9 @@ def validate_source(src: Source, clips=None, seed: int = 0, workers: int = 1, pr
     jobs = _chunks(src, indices, workers)
     with tqdm(total=int(indices.size), unit="clip", desc=f"{src.name}: checking", disable=not progress,
               dynamic_ncols=True, leave=False) as bar:
-        for part in _pool_map(jobs, workers):
+        for job, part in zip(jobs, _pool_map(jobs, workers)):  # imap keeps the job order
             result.merge(part)
-            bar.update(part.clips if part.clips else 0)
+            bar.update(len(job["indices"]))
     src.result = result
     _alignment_verdicts(src, th)
     src.seconds = time.monotonic() - t0
