@@ -193,3 +193,17 @@ def test_plain_errors_in_metres(cfg):
     assert res.errors["depth_l1"] == pytest.approx(2.0, abs=1e-4)
     assert res.errors["future_depth_l1"] == pytest.approx(0.5, abs=1e-4)
     assert res.errors["traj_l1"] == pytest.approx(0.2, abs=1e-5)
+
+
+def test_scale_normalize_option_is_scale_invariant(cfg):
+    c = apply_overrides(cfg, ["backbone.scale_normalize=true", "loss.grad_weight=0"])
+    g = torch.Generator().manual_seed(0)
+    gt = torch.rand(1, 2, 4, 4, generator=g) * 20 + 1
+    pred = gt * 1.3 + torch.rand(1, 2, 4, 4, generator=g)
+    conf = torch.ones(1, 2, 4, 4)
+    mask = L.pixel_mask(gt, torch.ones(1, 2, dtype=torch.bool), 1)
+    a = L.regression_loss(pred, conf, gt, mask, c)
+    b = L.regression_loss(pred * 7.0, conf, gt * 3.0, mask, c)  # any metric scale on either side
+    assert float(a) == pytest.approx(float(b), rel=1e-5)
+    plain = L.regression_loss(pred * 7.0, conf, gt * 3.0, mask, apply_overrides(c, ["backbone.scale_normalize=false"]))
+    assert float(plain) != pytest.approx(float(b), rel=1e-2)

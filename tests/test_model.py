@@ -184,3 +184,19 @@ def test_paper_preset_size_by_config_alone():
     assert sum(p.numel() for p in core) == 1_190_596_120
     assert m.action_model.queries.shape == (64, 8, 1024)
     assert m.world_model.latents.shape == (4, 64, 1024)
+
+
+def test_gradient_checkpointing_changes_nothing_but_memory(cfg, batch):
+    torch.manual_seed(0)
+    plain = gwmodel.build_model(cfg).train()
+    ckpt = gwmodel.build_model(apply_overrides(cfg, ["backbone.grad_checkpointing=true"])).train()
+    ckpt.load_state_dict(plain.state_dict())
+    losses = []
+    for m in (plain, ckpt):
+        res = compute_losses(m(batch, "1"), batch, cfg, "1")
+        res.total.backward()
+        losses.append(float(res.total.detach()))
+    assert losses[0] == pytest.approx(losses[1], rel=1e-6)
+    for (n, a), b in zip(plain.aggregator.named_parameters(), ckpt.aggregator.parameters()):
+        if a.grad is not None:
+            torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-6, msg=n)
