@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import io
 import json
-import zipfile
+import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -112,20 +113,45 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     return bgr[..., ::-1].copy()
 
 
+_NPY_HEADERS = {}
+_DOS_DATE = (0 << 9) | (1 << 5) | 1  # 1980-01-01, the zip epoch: fixed so identical arrays give identical bytes
+
+
+def _npy_bytes(arr: np.ndarray) -> bytes:
+    """``.npy`` bytes of a C-contiguous, non-object array (format 1.0, as np.save writes it); headers are cached
+    by (dtype, shape), since every clip repeats the same few."""
+    key = (arr.dtype.str, arr.shape)
+    head = _NPY_HEADERS.get(key)
+    if head is None:
+        buf = io.BytesIO()
+        np.lib.format.write_array_header_1_0(buf, np.lib.format.header_data_from_array_1_0(arr))
+        head = _NPY_HEADERS[key] = buf.getvalue()
+    return head + arr.tobytes()
+
+
 def encode_npz(arrays: dict) -> bytes:
-    """Deterministic .npz: members in the given order, fixed timestamps, no compression, no pickles."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-        for name, arr in arrays.items():
-            arr = np.ascontiguousarray(arr)
-            if arr.dtype.hasobject:
-                raise TypeError(f"{name}: object arrays would need pickles")
-            member = io.BytesIO()
-            np.lib.format.write_array(member, arr, allow_pickle=False)
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.external_attr = 0o644 << 16
-            zf.writestr(info, member.getvalue())
-    return buf.getvalue()
+    """Deterministic .npz: members in the given order, fixed timestamps, no compression, no pickles.
+
+    A plain stored zip (the layout ``np.load`` reads), written directly: ``zipfile`` and ``np.save`` cost more
+    per clip than the rest of its small members together.
+    """
+    local, central, pos = [], [], 0
+    for name, arr in arrays.items():
+        arr = np.ascontiguousarray(arr)
+        if arr.dtype.hasobject:
+            raise TypeError(f"{name}: object arrays would need pickles")
+        data = _npy_bytes(arr)
+        fname = f"{name}.npy".encode()
+        crc = zlib.crc32(data)
+        head = struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, 0, 0, _DOS_DATE, crc, len(data), len(data),
+                           len(fname), 0)
+        central.append(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, (3 << 8) | 20, 20, 0, 0, 0, _DOS_DATE, crc,
+                                   len(data), len(data), len(fname), 0, 0, 0, 0, 0o644 << 16, pos) + fname)
+        local += [head, fname, data]
+        pos += len(head) + len(fname) + len(data)
+    cd = b"".join(central)
+    end = struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(central), len(central), len(cd), pos, 0)
+    return b"".join(local) + cd + end
 
 
 def decode_npz(data: bytes) -> dict:

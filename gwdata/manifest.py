@@ -23,7 +23,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from . import clip as clipfmt
-from .atomic import atomic_open, canonical_json
+from .atomic import atomic_open
 from .errors import GwdataError
 from .paths import inside, relative
 from .segment import MAX_SEGMENT_FRAMES, SEGMENT_MEMBER, SegmentBuilder
