@@ -5,13 +5,17 @@ Rows, all in one run over the same shards (page cache warm after the first read;
 
 - ``raw read``: every shard file read sequentially in 4 MiB blocks (the disk / page-cache floor).
 - ``webdataset``: plain ``webdataset.WebDataset(shards, shardshuffle=False)`` iterated in order, each sample (a
-  segment) expanded into its clips with ``gwdata.segment.expand_segment`` (same fields as the loader), no
-  batching.
+  segment) expanded into its clips with ``gwdata.segment.expand_segment`` (same fields as the loader; each
+  frame decoded once per segment), no batching.
 - ``MixDataset``: one epoch of the mix through ``ds.dataloader(num_workers=k)`` (random access through the
   per-clip index, exact mixture, resumable), collated into torch batches; also once without collation.
 
-MB/s counts the stored bytes of the delivered clips (all their members), the same measure for every row.
-The schedule's own cost is reported per sample, for one bulk call over 10^6 positions and for per-batch calls.
+MB/s counts the stored bytes each row reads: the whole shards for raw reads and webdataset, the members of each
+delivered clip for the loader (a frame shared by overlapping clips is read once per clip there). Every row runs
+``--repeat`` times, interleaved (row 1, row 2, ..., row 1, ...) so that load from other users hits all rows
+alike; the table gives each row's best time and the median (min–max) over the runs, and the ratio against the
+webdataset row of the same round. The schedule's own cost is reported per sample, for one bulk call over
+10^6 positions and for per-batch calls.
 
     python bench/bench_loader.py                          # builds toy datasets in a temp dir
     python bench/bench_loader.py --data OS/ --data NUS/ --ratio 1:1 --batch-size 16
@@ -23,6 +27,7 @@ import argparse
 import os
 import platform
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -35,7 +40,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gwdata import open_dataset  # noqa: E402
 from gwdata import clip as clipfmt  # noqa: E402
 from gwdata import mix as mixlib  # noqa: E402
-from gwdata.segment import expand_segment  # noqa: E402
+from gwdata import segment  # noqa: E402
+
+from bench.convbench import commit  # noqa: E402
 
 
 def build_toy(folder: Path, sizes, hw) -> list:
@@ -78,7 +85,7 @@ def bench_wds(shards, fields, frames, batch_size=None) -> tuple:
     pending = []
     for sample in wds.WebDataset([str(s) for s in shards], shardshuffle=False, empty_check=False):
         nbytes += sum(len(v) for k, v in sample.items() if not k.startswith("__"))
-        for clip in expand_segment(sample, fields=fields, frames=frames):
+        for clip in segment.expand_segment(sample, fields=fields, frames=frames):
             n += 1
             if batch_size:
                 pending.append(clip)
@@ -97,20 +104,17 @@ def cpu_seconds() -> float:
 
 def run_rows(specs, repeat):
     """Run every row ``repeat`` times, interleaved (row 1, row 2, ..., row 1, ...) so that changing load on a
-    shared machine hits all rows alike; keep each row's fastest wall time and its lowest CPU time."""
-    best = {}
+    shared machine hits all rows alike. Returns per row (name, workers, clips, nbytes, [wall s], [CPU s])."""
+    runs = {name + workers: [name, workers, 0, 0, [], []] for name, workers, _ in specs}
     for _ in range(max(1, repeat)):
         for name, workers, fn in specs:
             c = cpu_seconds()
             dt, n, nbytes = fn()
-            cpu = cpu_seconds() - c
-            old = best.get(name + workers)
-            if old is None:
-                best[name + workers] = [name, workers, n, dt, nbytes, cpu]
-            else:
-                old[3] = min(old[3], dt)
-                old[5] = min(old[5], cpu)
-    return [tuple(best[name + workers]) for name, workers, _ in specs]
+            r = runs[name + workers]
+            r[2], r[3] = n, nbytes
+            r[4].append(dt)
+            r[5].append(cpu_seconds() - c)
+    return [tuple(runs[name + workers]) for name, workers, _ in specs]
 
 
 def bench_loader(mix_path, workers, fields, frames, batch_size, bytes_per_clip, collate=True) -> tuple:
@@ -159,7 +163,7 @@ def main(argv=None):
     ap.add_argument("--workers", default="0,1,2")
     ap.add_argument("--fields", default=None, help="comma-separated clip fields (default: all)")
     ap.add_argument("--frames", default=None, help="frame selection for images/depth/points: all|obs|fut")
-    ap.add_argument("--repeat", type=int, default=2, help="runs per row; the fastest is reported")
+    ap.add_argument("--repeat", type=int, default=5, help="interleaved runs per row")
     ap.add_argument("--keep", action="store_true", help="keep the temp dir")
     args = ap.parse_args(argv)
 
@@ -201,7 +205,7 @@ def main(argv=None):
             specs.append(("MixDataset + collate", str(k),
                           lambda k=k: bench_loader(mix_path, k, fields, frames, bs, bytes_per_clip)))
         rows = run_rows(specs, args.repeat)
-        wds_rate = rows[1][2] / rows[1][3]
+        wds_times = rows[1][4]
         bulk, per_batch, t7 = bench_schedule(mix, args.batch_size)
 
         fmt = mix.doc["clip_format"]
@@ -209,14 +213,20 @@ def main(argv=None):
               f"data: {', '.join(f'{n} ({c})' for n, c in zip(mix.names, mix.clips))} clips, image "
               f"{fmt['image_hw'][0]}x{fmt['image_hw'][1]}, {fmt['n_obs']}+{fmt['n_fut']} frames; ratio "
               f"{':'.join(map(str, mix.ratio))}; epoch {mix.epoch_clips} clips; batch {args.batch_size}; fields "
-              f"{','.join(fields) if fields else 'all'}; page cache warm; best of {args.repeat} interleaved runs; "
-              f"times include DataLoader worker start-up; CPU = main process + workers.\n")
-        print("| reader | workers | clips | seconds | clips/s | MB/s | clips/s vs webdataset | CPU ms/clip |")
-        print("|---|---|---:|---:|---:|---:|---:|---:|")
-        for name, k, n, dt, nbytes, cpu in rows:
-            rel = "-" if name.startswith("raw") else f"{(n / dt) / wds_rate:.2f}x"
-            print(f"| {name} | {k} | {n} | {dt:.3f} | {n / dt:.1f} | {nbytes / dt / 1e6:.1f} | {rel} | "
-                  f"{1e3 * cpu / n:.1f} |")
+              f"{','.join(fields) if fields else 'all'}; page cache warm; {args.repeat} interleaved runs per row; "
+              f"times include DataLoader worker start-up; CPU = main process + workers; commit {commit()}.\n")
+        print("| reader | workers | clips | best s | median s (min–max) | clips/s (best) | MB/s read (best) | "
+              "clips/s vs webdataset, same round: median (min–max) | CPU ms/clip (median) |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+        wds_n = rows[1][2]
+        for name, k, n, nbytes, walls, cpus in rows:
+            best = min(walls)
+            rel = [(n / w) / (wds_n / w0) for w, w0 in zip(walls, wds_times)]
+            rel_s = "-" if name.startswith("raw") else \
+                f"{statistics.median(rel):.2f}x ({min(rel):.2f}–{max(rel):.2f})"
+            print(f"| {name} | {k} | {n} | {best:.3f} | {statistics.median(walls):.3f} ({min(walls):.3f}–"
+                  f"{max(walls):.3f}) | {n / best:.1f} | {nbytes / best / 1e6:.1f} | {rel_s} | "
+                  f"{1e3 * statistics.median(cpus) / n:.1f} |")
         print(f"\nSchedule cost: {bulk:.3f} µs/sample in one call over 10^6 positions "
               f"(10^7 positions: {t7:.2f} s); {per_batch:.2f} µs/sample in per-batch calls of "
               f"{args.batch_size}.")
