@@ -24,7 +24,7 @@ import numpy as np
 
 BLOCKS = 16
 BOOTSTRAP = 200
-MAX_EDGE_POINTS = 2000
+MAX_EDGE_POINTS = 800
 
 
 def grid(th):
@@ -67,24 +67,29 @@ def depth_edges(depth, kind: str, th) -> tuple:
         # pair each return with its next return to the right on the same scan line: the first valid pixel
         # within ``gap`` columns, in the same row or one row up or down (scan lines cross rows slowly)
         gap = max(3, int(np.ceil(0.02 * W)))
-        valid = depth > 0
-        pad = np.zeros((H + 2, W + gap), np.float32)
-        pad[1:-1, :W] = depth
-        found = np.zeros((H, W), bool)
-        zq = np.zeros((H, W), np.float32)
-        dxq = np.zeros((H, W), np.float32)
-        dyq = np.zeros((H, W), np.float32)
-        for dx in range(1, gap + 1):
-            for dy in (0, -1, 1):
-                nb = pad[1 + dy:1 + dy + H, dx:dx + W]
-                new = valid & ~found & (nb > 0)
-                zq[new], dxq[new], dyq[new] = nb[new], dx, dy
-                found |= new
-        v, u = np.nonzero(found)
-        za, zb = depth[v, u], zq[v, u]
+        v, u = np.nonzero(depth > 0)  # row-major order: sorted by (row, column)
+        stride = W + gap + 2
+        keys = v.astype(np.int64) * stride + u
+        best = np.full(v.size, gap + 1, np.int64)
+        pick = np.full(v.size, -1, np.int64)
+        dy_of = np.zeros(v.size, np.int64)
+        for dy in (0, -1, 1):  # the same row first: ties keep it
+            want = (v.astype(np.int64) + dy) * stride + u + 1
+            j = np.searchsorted(keys, want)
+            ok = j < keys.size
+            jj = np.where(ok, j, 0)
+            dx = keys[jj] - (v.astype(np.int64) + dy) * stride - u
+            ok &= (v[jj] == v + dy) & (dx >= 1) & (dx < best)
+            best = np.where(ok, dx, best)
+            pick = np.where(ok, jj, pick)
+            dy_of = np.where(ok, dy, dy_of)
+        found = pick >= 0
+        za, zb = depth[v[found], u[found]], depth[v[pick[found]], u[pick[found]]]
+        dxq, dyq = best[found], dy_of[found]
+        v, u = v[found], u[found]
         edge = np.maximum(za, zb) >= step * np.minimum(za, zb)
-        xs.append(u[edge] + 0.5 * dxq[v, u][edge].astype(np.float64))
-        ys.append(v[edge] + 0.5 * dyq[v, u][edge].astype(np.float64))
+        xs.append(u[edge] + 0.5 * dxq[edge].astype(np.float64))
+        ys.append(v[edge] + 0.5 * dyq[edge].astype(np.float64))
         zs.append(np.minimum(za, zb)[edge].astype(np.float64))
     x, y, z = np.concatenate(xs), np.concatenate(ys), np.concatenate(zs)
     if x.size > MAX_EDGE_POINTS:  # deterministic thinning of dense edge sets
@@ -99,16 +104,19 @@ def time_grid(th) -> np.ndarray:
     return np.round(np.arange(t0, t1 + dt / 2, dt), 6)
 
 
-def _fractional(M, a: float):
-    """(R, t) of the rigid motion M (4, 4) scaled to the fraction ``a`` (rotation angle and translation x a)."""
+def _fractional(M, a) -> tuple:
+    """(R (A, 3, 3), t (A, 3)) of the rigid motion M (4, 4) scaled to the fractions ``a`` (A,): rotation angle
+    and translation times a (Rodrigues' formula about M's rotation axis)."""
+    a = np.asarray(a, dtype=np.float64)
     R = M[:3, :3]
     ang = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    t = a[:, None] * M[:3, 3]
     if ang < 1e-12:
-        return np.eye(3), a * M[:3, 3]
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(ang))
-    rv = axis * ang * a
-    Ra, _ = cv2.Rodrigues(rv)
-    return Ra, a * M[:3, 3]
+        return np.broadcast_to(np.eye(3), (a.size, 3, 3)), t
+    k = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(ang))
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    th = (a * ang)[:, None, None]
+    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * (Kx @ Kx), t
 
 
 def _sample(G, mx, my, n):
@@ -150,13 +158,11 @@ def frame_scores(image, depth, K, kind: str, th, motion=None) -> tuple:
     if motion is not None and np.isfinite(motion[0]).all() and motion[1] > 0:
         M, dt = motion
         P = np.stack([(x - cx) / K[0, 0] * z, (y - cy) / K[1, 1] * z, z], 1)
-        tx, ty = np.empty((len(times), n)), np.empty((len(times), n))
-        for k, d in enumerate(times):
-            Ra, ta = _fractional(M, d / dt)
-            Q = (P - ta) @ Ra  # R^T (P - t): into the camera at t
-            zq = np.maximum(Q[:, 2], 1e-3)
-            tx[k] = K[0, 0] * Q[:, 0] / zq + cx
-            ty[k] = K[1, 1] * Q[:, 1] / zq + cy
+        Ra, ta = _fractional(M, times / dt)
+        Q = (P[None] - ta[:, None]) @ Ra  # row vectors: (P - t) R = (R^T (P - t))^T, into the camera at t
+        zq = np.maximum(Q[..., 2], 1e-3)
+        tx = K[0, 0] * Q[..., 0] / zq + cx
+        ty = K[1, 1] * Q[..., 1] / zq + cy
         time_scores = _sample(G, tx, ty, n)
     return grid_scores, time_scores, n
 

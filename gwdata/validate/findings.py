@@ -159,8 +159,9 @@ class Histogram:
 
     def add(self, values):
         v = np.asarray(values, dtype=np.float64).reshape(-1)
-        if v.size:
-            self.counts += np.histogram(np.clip(v, self.edges[0], self.edges[-1]), self.edges)[0]
+        if v.size:  # searchsorted + bincount: np.histogram would sort every value for uneven bins
+            k = np.clip(np.searchsorted(self.edges, v, side="right") - 1, 0, len(self.counts) - 1)
+            self.counts += np.bincount(k, minlength=len(self.counts))
 
     def merge(self, other: "Histogram"):
         self.counts += other.counts

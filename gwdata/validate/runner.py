@@ -142,21 +142,19 @@ def _open(path, taken) -> Source:
 
 
 def _chunks(src: Source, indices: np.ndarray, workers: int) -> list:
-    """Contiguous runs of ``indices`` cut at segment changes where possible, sized for the pool."""
+    """Runs of ``indices`` made of whole segments (a segment's frames are then decoded once, in one worker),
+    about a quarter of a worker's share each so the pool stays busy."""
     if indices.size == 0:
         return []
     seg = np.asarray(src.index.column("segment").to_pylist(), dtype=object)[indices]
-    starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
-    target = max(8, int(np.ceil(indices.size / max(1, 4 * workers))))
+    starts = list(np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])) + [indices.size]
+    target = 1 << 62 if workers <= 1 else max(8, int(np.ceil(indices.size / (4 * workers))))
     jobs, cur = [], []
-    bounds = list(starts) + [indices.size]
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        for c0 in range(a, b, target):  # a long segment is cut too (its frame cache restarts: a little re-decoding)
-            piece = indices[c0:min(b, c0 + target)]
-            if cur and len(cur) + piece.size > target:
-                jobs.append(cur)
-                cur = []
-            cur = cur + piece.tolist()
+    for a, b in zip(starts[:-1], starts[1:]):
+        if cur and len(cur) + (b - a) > target:
+            jobs.append(cur)
+            cur = []
+        cur = cur + indices[a:b].tolist()
     if cur:
         jobs.append(cur)
     return [{"manifest": src.manifest_path, "depth_kind": src.depth_kind, "indices": j} for j in jobs]

@@ -151,7 +151,7 @@ class ChunkScanner:
 
     def _scan_clip(self, i, row):
         r, th, checks = self.result, self.th, self.checks
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         if row["segment"] != self._segment:
             self._segment = row["segment"]
             self._frames.clear()
@@ -171,11 +171,11 @@ class ChunkScanner:
                                                                     f"decode ({type(e).__name__}: {e})")
             return
         checks["integrity.decode"].add(row["key"], PASS)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         r.decode_s += t1 - t0
         r.clips += 1
         if not schema.check_clip(clip, checks, th):
-            r.check_s += time.perf_counter() - t1
+            r.check_s += time.process_time() - t1
             return
         hw = tuple(meta["image_hw"])
         r.formats.add((meta["schema_version"], meta["n_obs"], meta["n_fut"], float(meta["step_s"]), hw,
@@ -203,7 +203,7 @@ class ChunkScanner:
         values.check_clip(clip, th, checks)
         chain.check_clip(clip, th, checks)
         self._warp_clip(clip, frames, key)
-        r.check_s += time.perf_counter() - t1
+        r.check_s += time.process_time() - t1
 
     def _warp_clip(self, clip, frames, key):
         th = self.th

@@ -71,7 +71,8 @@ class Thresholds:
     # ---- image-depth alignment (per scene and camera, accumulated over frames)
     align_depth_step: float = 0.1            # a depth edge: the neighbour is this much (relative) farther
     align_min_edge_points: int = 300         # fewer depth-edge points in a scene/camera: no verdict (warning)
-    align_min_contrast: float = 1.15         # edge score at the best alignment (1.0 = edges land at random)
+    align_min_contrast: float = 1.6          # edge score at the best alignment (1.0 = edges land at random;
+                                             # clean synthetic data 1.9-2.7)
     align_shift_max_px: float = 1.0          # |estimated shift| beyond this, with a CI excluding 0, fails
     align_zoom_max_px: float = 1.5           # |zoom| x W / 2 (displacement at the image border) beyond this fails
     align_min_width_px: int = 200            # narrower images get the estimates but no verdict (sub-pixel effects
@@ -100,10 +101,12 @@ _DENSE = replace(
     warp_inlier_min=0.7,
     warp_min_points=200,
     align_min_edge_points=500,
-    align_min_contrast=1.3,
+    align_min_contrast=1.6,
     align_shift_max_px=0.5,
     align_zoom_max_px=0.75,
     align_estimate_y=True,
+    align_shift_grid_px=2,                   # dense edges are exact: a smaller grid, and beyond it is a failure
+    align_zoom_grid=(-0.02, 0.02, 0.005),
     align_time_max_s=0.010,
     align_judge_shift_zoom=True,
 )

@@ -15,7 +15,6 @@ are the median residual and the share of points within ``warp_inlier_rel`` of th
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 
@@ -39,7 +38,7 @@ class SparseTarget:
     At a query point the valid pixels of a (2 rx + 1) x (2 ry + 1) window around its nearest pixel are fitted
     with an affine function of (u, v) by least squares, which is exact for a planar surface (inverse depth is
     affine in the image for a plane), and the fit is evaluated at the sub-pixel query position. Window sums
-    come from box filters, so a frame costs a few image-sized filters. A fit is refused where fewer than 6
+    come from prefix sums of the returns' moments, two lookups per window row and query. A fit is refused where fewer than 6
     pixels support it, where they do not span both image directions (one scan line), or where its RMS residual
     exceeds ``fit_rel`` of the value (the window straddles a depth step).
     """
@@ -48,24 +47,34 @@ class SparseTarget:
 
     def __init__(self, depth, fit_rel: float):
         H, W = depth.shape
-        self.shape = (H, W)
         self.rx, self.ry = max(2, int(np.ceil(0.012 * W))), max(3, int(np.ceil(0.04 * H)))
         self.fit_rel = fit_rel
-        m = (depth > 0).astype(np.float64)
-        inv = np.where(depth > 0, 1.0 / np.where(depth > 0, depth, 1.0), 0.0)
-        v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-        u, v = u - W / 2, v - H / 2  # centred coordinates keep the sums well conditioned
-        k = (2 * self.rx + 1, 2 * self.ry + 1)
-        terms = (m, m * u, m * v, m * u * u, m * u * v, m * v * v, m * inv, m * inv * u, m * inv * v, m * inv * inv)
-        self.sums = np.stack([cv2.boxFilter(t, cv2.CV_64F, k, normalize=False,
-                                            borderType=cv2.BORDER_CONSTANT) for t in terms], -1)
         self.W, self.H = W, H
+        v, u = np.nonzero(depth > 0)  # row-major: sorted by (row, column)
+        inv = 1.0 / depth[v, u].astype(np.float64)
+        uc, vc = u - W / 2.0, v - H / 2.0  # centred coordinates keep the sums well conditioned
+        terms = np.stack([np.ones_like(inv), uc, vc, uc * uc, uc * vc, vc * vc, inv, inv * uc, inv * vc, inv * inv], 1)
+        # prefix sums of the 10 moments over the returns in row-major order: the returns of one row inside a
+        # column range are one contiguous run, so a window sum is two lookups per row of the window
+        self.stride = W + 2 * self.rx + 2
+        self.keys = v.astype(np.int64) * self.stride + u
+        self.prefix = np.concatenate([np.zeros((1, 10)), np.cumsum(terms, 0)])
+
+    def _window_sums(self, pu, pv):
+        u0, u1 = np.clip(pu - self.rx, 0, self.W), np.clip(pu + self.rx + 1, 0, self.W)
+        out = np.zeros((pu.size, 10))
+        for dr in range(-self.ry, self.ry + 1):
+            row = (pv + dr) * self.stride
+            lo = np.searchsorted(self.keys, row + u0)
+            hi = np.searchsorted(self.keys, row + u1)
+            out += self.prefix[hi] - self.prefix[lo]
+        return out
 
     def interpolate(self, u, v):
         """Inverse depth at points (N,) and whether it is usable."""
         pu = np.clip(np.rint(u).astype(np.int64), 0, self.W - 1)
         pv = np.clip(np.rint(v).astype(np.int64), 0, self.H - 1)
-        S = self.sums[pv, pu]                                   # (N, 10)
+        S = self._window_sums(pu, pv)                          # (N, 10)
         n, su, sv, suu, suv, svv, si, siu, siv, sii = S.T
         uc, vc = u - self.W / 2, v - self.H / 2
         # normal equations of i ~ a + b (u - uc) + c (v - vc) over the window
@@ -102,8 +111,8 @@ def warp_residuals(depth_prev, K_prev, depth_cur, K_cur, rel, kind: str, th, tar
     """
     H, W = depth_cur.shape
     v, u = np.nonzero(depth_prev > 0)
-    if kind == "dense" and u.size > 40000:  # a regular subsample keeps dense frames cheap; the median is stable
-        step = int(np.ceil(u.size / 40000))
+    if kind == "dense" and u.size > 10000:  # a regular subsample keeps dense frames cheap; the median is stable
+        step = int(np.ceil(u.size / 10000))
         u, v = u[::step], v[::step]
     z = depth_prev[v, u].astype(np.float64)
     K = np.asarray(K_prev, dtype=np.float64)
