@@ -46,9 +46,9 @@ class TinyMix:
     world: object
 
 
-@pytest.fixture(scope="session")
-def tiny_mix(tmp_path_factory, world):
-    """Session-wide converted synthetic mix (see :class:`TinyMix`); about 25 s on 2 cores, built once."""
+def build_tiny_mix(base, world) -> TinyMix:
+    """Write the four native fixtures of ``world`` under ``base``, convert them at TINY_SIZE and mix them 10:10:1:1
+    (what the ``tiny_mix`` fixture returns; bench/bench_train.py builds the same data with it)."""
     from gwdata.assembly import ClipOptions
     from gwdata.convert import convert
     from gwdata.mix import write_mix
@@ -56,7 +56,7 @@ def tiny_mix(tmp_path_factory, world):
     from gwdata.synth.nuscenes_writer import SceneSpec, write_nuscenes
     from gwdata.synth.openscene_writer import LogSpec, write_openscene
 
-    base = tmp_path_factory.mktemp("tiny_mix")
+    base = Path(base)
     raw = {s: base / "raw" / s for s in ("openscene", "nuscenes", "paralleldomain", "realdrivesim")}
     # 20 OpenScene frames at 2 Hz: 13 clips, of which the 9 whose current frame has 4 s of log after it carry a
     # trajectory (the planning stages train on those)
@@ -77,3 +77,9 @@ def tiny_mix(tmp_path_factory, world):
     write_mix([datasets[s] for s in ("openscene", "nuscenes", "paralleldomain", "realdrivesim")], TINY_RATIO,
               mix_path, seed=0)
     return TinyMix(mix=mix_path, datasets=datasets, raw=raw, size=TINY_SIZE, world=world)
+
+
+@pytest.fixture(scope="session")
+def tiny_mix(tmp_path_factory, world):
+    """Session-wide converted synthetic mix (see :class:`TinyMix`); about 25 s on 2 cores, built once."""
+    return build_tiny_mix(tmp_path_factory.mktemp("tiny_mix"), world)

@@ -349,3 +349,17 @@ def test_two_process_gloo_run_matches_one_process_with_the_same_global_batch(tin
         torch.testing.assert_close(w0[k], single[k], rtol=1e-4, atol=1e-5)
     # rank 0 wrote the checkpoint, with both ranks' RNG states
     assert len(ckpt.load_state(tmp_path / "ddp" / "ckpt-2")["rng"]) == 2
+
+
+def test_config_file_then_options_then_set(tmp_path):
+    f = tmp_path / "run.yaml"
+    f.write_text("preset: tiny\noptim:\n  warmup_steps: 7\ntrain:\n  steps_plan: 11\n  batch_size: 3\n")
+    cfg = resolve_config(str(f), "2-plan", batch_size=4, lr=5e-4, sets=["optim.lr=2e-4", "train.keep_last=2"])
+    assert (cfg.optim.warmup_steps, cfg.train.steps_plan, cfg.train.batch_size) == (7, 11, 4)
+    assert cfg.optim.lr == 2e-4 and cfg.train.keep_last == 2  # --set wins over --lr
+    cfg = resolve_config(str(f), "2-plan", steps=5)
+    assert cfg.train.steps_plan == 5 and cfg.train.steps_stage1 == 40
+    from gwdata.errors import GwdataError
+
+    with pytest.raises(GwdataError, match="train.batch_size"):
+        resolve_config("tiny", "1", sets=["train.batch_size=0"])
