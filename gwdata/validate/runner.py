@@ -204,22 +204,29 @@ def validate_source(src: Source, clips=None, seed: int = 0, workers: int = 1, pr
             "manifest", WARN, reason=f"{len(failed)} scene(s) failed to convert and hold no clips (e.g. "
                                      f"{failed[0]}; see failures.jsonl)")
     jobs = _chunks(src, indices, workers)
+    # the last checked clip of each stream: once the ordered results pass it, its alignment is final and its
+    # score grids can go (memory then grows with the streams in flight, not with the dataset)
+    scene, camera = src.index.column("scene").to_pylist(), src.index.column("camera").to_pylist()
+    last = {f"{scene[i]}/{camera[i]}": int(i) for i in indices}
+    src.result = result
     with tqdm(total=int(indices.size), unit="clip", desc=f"{src.name}: checking", disable=not progress,
               dynamic_ncols=True, leave=False) as bar:
         for job, part in zip(jobs, _pool_map(jobs, workers)):  # imap keeps the job order
             result.merge(part)
             bar.update(len(job["indices"]))
-    src.result = result
-    _alignment_verdicts(src, th)
+            done = max(job["indices"])
+            _alignment_verdicts(src, th, [k for k in result.align if last.get(k, -1) <= done])
+    _alignment_verdicts(src, th, list(result.align))
     src.seconds = time.monotonic() - t0
 
 
-def _alignment_verdicts(src: Source, th):
+def _alignment_verdicts(src: Source, th, streams):
+    """Estimate, judge and drop the score grids of ``streams`` (scene/camera keys whose clips are all merged)."""
     chk = src.result.checks["geometry.alignment"]
     widths = {f[4][1] for f in src.result.formats}
     width = min(widths) if widths else 0
-    for stream in sorted(src.result.align):
-        est = alignment.estimate(src.result.align[stream], th)
+    for stream in sorted(streams):
+        est = alignment.estimate(src.result.align.pop(stream), th)
         src.alignment[stream] = est
         st, reason = alignment.verdict(est, th, width)
         chk.add(stream, st, est.contrast if est.points >= th.align_min_edge_points else None, reason)
