@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tarfile
 from collections import Counter
 from pathlib import Path
 
@@ -72,14 +71,18 @@ def header_problem(path: str, fd_read, offset: int, size: int, name: str, sample
     if offset < 512:
         return f"member {name} at offset {offset} has no tar header before it"
     hdr = fd_read(path, offset - 512, 512)
+    # ustar/GNU header fields: name [0, 100), size [124, 136) in octal; the checksum [148, 156) covers the block
     try:
-        info = tarfile.TarInfo.frombuf(hdr, "utf-8", "surrogateescape")
-    except tarfile.TarError as e:
-        return f"no tar header before member {name} at offset {offset} ({e})"
-    if info.size != size:
-        return f"tar header of {name} says {info.size} bytes, the index {size}"
+        stored = hdr[:100].split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
+        hsize = int(hdr[124:136].split(b"\0", 1)[0].strip() or b"0", 8)
+        chksum = int(hdr[148:156].split(b"\0", 1)[0].strip() or b"-1", 8)
+    except ValueError:
+        return f"no tar header before member {name} at offset {offset}"
+    if chksum != sum(hdr[:148]) + 8 * 32 + sum(hdr[156:]):
+        return f"no tar header before member {name} at offset {offset} (header checksum mismatch)"
+    if hsize != size:
+        return f"tar header of {name} says {hsize} bytes, the index {size}"
     full = f"{sample_key}.{name}"
-    stored = info.name
     # a GNU long name leaves only its first 100 characters in this header: compare what is there
     ok = stored.startswith(sample_key + ".") and (stored.endswith("." + name) or len(stored) >= 99)
     if not ok and len(stored) >= 99:

@@ -96,6 +96,7 @@ class ChunkScanner:
         self.reader = RangeReader()
         self.folder = self.ds.folder
         self._segment = None
+        self._headers_ok = set()
         self._frames = _LRU(64)
         self._warps = _LRU(64)
 
@@ -106,6 +107,8 @@ class ChunkScanner:
         start = int(row["segment_start"])
         problems = []
         for name, off, size in zip(row["member_names"], row["member_offsets"], row["member_sizes"]):
+            if off in self._headers_ok:  # a segment frame shared with an earlier clip: already checked
+                continue
             want = name
             m = _FRAME_MEMBER.match(name)
             if m:  # clip frame i is segment frame segment_start + i
@@ -116,6 +119,8 @@ class ChunkScanner:
                 p = str(e)
             if p:
                 problems.append(p)
+            else:
+                self._headers_ok.add(off)
         return problems
 
     def _read(self, i: int, row: dict):
@@ -154,6 +159,7 @@ class ChunkScanner:
         t0 = time.process_time()
         if row["segment"] != self._segment:
             self._segment = row["segment"]
+            self._headers_ok.clear()
             self._frames.clear()
             self._warps.clear()
         members = self._read(i, row)

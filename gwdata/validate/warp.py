@@ -110,10 +110,10 @@ def warp_residuals(depth_prev, K_prev, depth_cur, K_cur, rel, kind: str, th, tar
         residuals float64 (N,) over the co-visible points.
     """
     H, W = depth_cur.shape
-    v, u = np.nonzero(depth_prev > 0)
-    if kind == "dense" and u.size > 10000:  # a regular subsample keeps dense frames cheap; the median is stable
-        step = int(np.ceil(u.size / 10000))
-        u, v = u[::step], v[::step]
+    step = int(np.ceil(np.sqrt(H * W / 10000))) if kind == "dense" else 1
+    # dense: a regular grid of about 10000 pixels keeps frames cheap; the median is stable
+    v, u = np.nonzero(depth_prev[::step, ::step] > 0)
+    v, u = v * step, u * step
     z = depth_prev[v, u].astype(np.float64)
     K = np.asarray(K_prev, dtype=np.float64)
     x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0] * z
