@@ -363,3 +363,19 @@ def test_config_file_then_options_then_set(tmp_path):
 
     with pytest.raises(GwdataError, match="train.batch_size"):
         resolve_config("tiny", "1", sets=["train.batch_size=0"])
+
+
+def test_an_error_mid_run_keeps_the_completed_steps(tiny_mix, tmp_path):
+    from gwdata.errors import GwdataError
+
+    def broken(step, micro, batch):
+        if step == 3:
+            raise GwdataError("clip cannot be decoded (test)", "shard-000000.tar")
+
+    out = tmp_path / "err"
+    assert train(_spec(tiny_mix.datasets["openscene"], "2-world", out, 4, hooks={"batch": broken})) == 1
+    state = ckpt.load_state(out / "ckpt-2")
+    # the checkpoint is that of step 2: the batches the failed step fetched are served again on resume
+    assert state["step"] == 2 and state["loader"]["consumed_samples"] == 4
+    assert train(_spec(tiny_mix.datasets["openscene"], "2-world", out, 4, resume=True)) == 0
+    assert [r["step"] for r in _metrics(out)] == [1, 2, 3, 4]

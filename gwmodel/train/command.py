@@ -59,7 +59,7 @@ def resolve_config(config: str, stage: str, steps=None, batch_size=None, grad_ac
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def train(data, stage, config, out, steps, batch_size, grad_accum, lr, ckpt_every, log_every, init, pretrained,
           cameras, resume, workers, seed, sets, no_progress):
-    """Train GeoWorldAD's stage STAGE from shard manifests (single process, or under torchrun for DDP).
+    """Train one GeoWorldAD stage (--stage) from shard manifests: one process, or DDP under torchrun.
 
     Under torchrun: torchrun --nproc-per-node N --no-python gwdata train ... . Exit codes: 0 done, 1 stopped by
     errors or non-finite steps, 2 bad input, 130 interrupted (after writing a checkpoint).

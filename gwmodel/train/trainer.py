@@ -351,128 +351,143 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
     progress = _Progress(spec.progress and info.is_main, total, start)
     keep_last = cfg.train.keep_last
 
-    def save(step_done: int):
-        rngs = dd.gather_objects(info, dd.rng_state())
+    def save(step_done: int, snap=None):
+        # snap: (loader state, RNG state) taken when step ``step_done`` was complete (after an error mid-step)
+        rngs = [snap[1]] if snap is not None else dd.gather_objects(info, dd.rng_state())
         if info.is_main:
             st = {"format": ckpt.STATE_FORMAT, "step": step_done, "stage": stage, "config": to_dict(cfg),
                   "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": rngs,
-                  "loader": stream.state_dict(), "world_size": Wd, "global_batch": G, "bad_streak": bad_streak,
-                  "run": ident}
+                  "loader": snap[0] if snap is not None else stream.state_dict(), "world_size": Wd,
+                  "global_batch": G, "bad_streak": bad_streak, "run": ident}
             ckpt.write_checkpoint(out, step_done, ckpt.model_state(model), st, keep_last)
         dd.barrier(info)
 
     code = EXIT_OK
     step = start
     with _Signals() as signals:
-        while step < total:
-            t0 = time.perf_counter()
-            batches, n_global = [], 0
-            for a in range(A):
-                b, n = stream.next()
-                if hook_batch is not None:
-                    b = hook_batch(step + 1, a, b) or b
-                batches.append(b)
-                n_global += n
-            t_data = time.perf_counter() - t0
-            sums, n_local, bad_keys = {}, 0, []
-            for a, batch in enumerate(batches):
-                keys = [m["key"] for m in batch["meta"]]
-                real = sum(1 for m in batch["meta"] if not m.get("mix_padding", False))
-                scale = real * Wd / max(n_global, 1)
-                ctx = net.no_sync() if (info.distributed and a < A - 1) else nullcontext()
-                with ctx:
-                    dev = _to_device(batch, info.device)
-                    with autocast():
-                        res_out = net(dev, stage)
-                    res_out = _to_float(res_out)
-                    targets = None
-                    if want_scores:
-                        targets = torch.as_tensor(score_targets(res_out["trajectory"].detach().cpu(), batch)["score"],
-                                                  dtype=torch.float32)
-                    res = compute_losses(res_out, dev, cfg, stage, score_targets=targets)
-                    finite = bool(torch.isfinite(res.total.detach()))
-                    if not finite:
-                        bad_keys.extend(keys)
-                    # a non-finite loss is still back-propagated, so every rank's gradient all-reduce runs in
-                    # step; the step is then skipped on every rank and its gradients are discarded
-                    (res.total * scale).backward()
-                if real:
-                    n_local += real
-                    for k, v in [("loss", res.total.detach())] + [(f"loss/{t}", x.detach())
-                                                                    for t, x in res.terms.items()]:
-                        sums[k] = sums.get(k, 0.0) + float(v) * real
-                    for k, v in res.errors.items():
-                        if math.isfinite(v):
-                            s, c = sums.get(k, (0.0, 0))
-                            sums[k] = (s + v * real, c + real)
-            flags = dd.all_max(info, [1.0 if bad_keys else 0.0, 1.0 if signals.signum is not None else 0.0])
-            bad, stop = flags[0] > 0, flags[1] > 0
-            grad_norm = None
-            if not bad:
-                max_norm = cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else float("inf")
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
-                bad = not math.isfinite(grad_norm)
-            lr = sched.lr
-            if not bad:
-                opt.step()
-                bad_streak = 0
-            else:
-                bad_streak += 1
-            opt.zero_grad(set_to_none=True)
-            sched.step()
-            step += 1
-            dt = time.perf_counter() - t0
+        try:
+            while step < total:
+                snap = (stream.state_dict(), dd.rng_state())
+                t0 = time.perf_counter()
+                batches, n_global = [], 0
+                for a in range(A):
+                    b, n = stream.next()
+                    if hook_batch is not None:
+                        b = hook_batch(step + 1, a, b) or b
+                    batches.append(b)
+                    n_global += n
+                t_data = time.perf_counter() - t0
+                sums, n_local, bad_keys = {}, 0, []
+                for a, batch in enumerate(batches):
+                    keys = [m["key"] for m in batch["meta"]]
+                    real = sum(1 for m in batch["meta"] if not m.get("mix_padding", False))
+                    scale = real * Wd / max(n_global, 1)
+                    ctx = net.no_sync() if (info.distributed and a < A - 1) else nullcontext()
+                    with ctx:
+                        dev = _to_device(batch, info.device)
+                        with autocast():
+                            res_out = net(dev, stage)
+                        res_out = _to_float(res_out)
+                        targets = None
+                        if want_scores:
+                            proposals = res_out["trajectory"].detach().cpu()
+                            targets = torch.as_tensor(score_targets(proposals, batch)["score"], dtype=torch.float32)
+                        res = compute_losses(res_out, dev, cfg, stage, score_targets=targets)
+                        finite = bool(torch.isfinite(res.total.detach()))
+                        if not finite:
+                            bad_keys.extend(keys)
+                        # a non-finite loss is still back-propagated, so every rank's gradient all-reduce runs in
+                        # step; the step is then skipped on every rank and its gradients are discarded
+                        (res.total * scale).backward()
+                    if real:
+                        n_local += real
+                        for k, v in [("loss", res.total.detach())] + [(f"loss/{t}", x.detach())
+                                                                        for t, x in res.terms.items()]:
+                            sums[k] = sums.get(k, 0.0) + float(v) * real
+                        for k, v in res.errors.items():
+                            if math.isfinite(v):
+                                s, c = sums.get(k, (0.0, 0))
+                                sums[k] = (s + v * real, c + real)
+                flags = dd.all_max(info, [1.0 if bad_keys else 0.0, 1.0 if signals.signum is not None else 0.0])
+                bad, stop = flags[0] > 0, flags[1] > 0
+                grad_norm = None
+                if not bad:
+                    max_norm = cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else float("inf")
+                    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+                    bad = not math.isfinite(grad_norm)
+                lr = sched.lr
+                if not bad:
+                    opt.step()
+                    bad_streak = 0
+                else:
+                    bad_streak += 1
+                opt.zero_grad(set_to_none=True)
+                sched.step()
+                step += 1
+                dt = time.perf_counter() - t0
 
-            # --- metrics (every rank joins the reductions of a logged step) --------------------------------
-            log_now = bad or step % cfg.train.log_every == 0 or step == total or stop
-            record = None
-            if log_now or hook_step is not None:
-                names = sorted(sums)
-                vals, cnts = [], []
-                for k in names:
-                    v = sums[k]
-                    if isinstance(v, tuple):
-                        vals.append(v[0]), cnts.append(v[1])
-                    else:
-                        vals.append(v), cnts.append(n_local)
-                if info.distributed and log_now:
-                    red = dd.all_mean(info, vals + cnts)
-                    vals, cnts = red[:len(names)], red[len(names):]
-                record = {"step": step}
-                for k, v, c in zip(names, vals, cnts):
-                    record[k] = _finite_or_none(v / c) if c else None
-                record.update({"lr": lr, "grad_norm": _finite_or_none(grad_norm), "clips_per_s": n_global / dt,
-                               "data_wait": t_data / dt, "epoch": ds.epoch, "skipped": bool(bad)})
-            if bad:
-                everyone = [k for ks in dd.gather_objects(info, bad_keys) for k in ks]
-                record["bad_keys"] = everyone
-                bad_log.append((step, everyone))
-                say(f"step {step}: non-finite {'loss' if everyone else 'gradient norm'}, step skipped"
-                    + (f" (clips: {', '.join(everyone[:8])}{' ...' if len(everyone) > 8 else ''})" if everyone else ""))
-            if info.is_main and record is not None:
-                if log_now:
-                    log.write(record)
-                if hook_step is not None:
-                    hook_step(dict(record))
-            progress.update(step, record.get("loss") if record else None, n_global / dt)
+                # --- metrics (every rank joins the reductions of a logged step) --------------------------------
+                log_now = bad or step % cfg.train.log_every == 0 or step == total or stop
+                record = None
+                if log_now or hook_step is not None:
+                    names = sorted(sums)
+                    vals, cnts = [], []
+                    for k in names:
+                        v = sums[k]
+                        if isinstance(v, tuple):
+                            vals.append(v[0]), cnts.append(v[1])
+                        else:
+                            vals.append(v), cnts.append(n_local)
+                    if info.distributed and log_now:
+                        red = dd.all_mean(info, vals + cnts)
+                        vals, cnts = red[:len(names)], red[len(names):]
+                    record = {"step": step}
+                    for k, v, c in zip(names, vals, cnts):
+                        record[k] = _finite_or_none(v / c) if c else None
+                    record.update({"lr": lr, "grad_norm": _finite_or_none(grad_norm), "clips_per_s": n_global / dt,
+                                   "data_wait": t_data / dt, "epoch": ds.epoch, "skipped": bool(bad)})
+                if bad:
+                    everyone = [k for ks in dd.gather_objects(info, bad_keys) for k in ks]
+                    record["bad_keys"] = everyone
+                    bad_log.append((step, everyone))
+                    say(f"step {step}: non-finite {'loss' if everyone else 'gradient norm'}, step skipped"
+                        + (f" (clips: {', '.join(everyone[:8])}{' ...' if len(everyone) > 8 else ''})"
+                           if everyone else ""))
+                if info.is_main and record is not None:
+                    if log_now:
+                        log.write(record)
+                    if hook_step is not None:
+                        hook_step(dict(record))
+                progress.update(step, record.get("loss") if record else None, n_global / dt)
 
-            if bad_streak >= MAX_BAD_STEPS:
-                save(step)
-                keys = sorted({k for _, ks in bad_log[-MAX_BAD_STEPS:] for k in ks})
-                progress.close()
-                say(f"stopped: {MAX_BAD_STEPS} consecutive steps with a non-finite loss or gradient (steps "
-                    f"{step - MAX_BAD_STEPS + 1}-{step}); clips: {', '.join(keys) or '(gradient only)'}; "
-                    f"checkpoint ckpt-{step} written")
-                code = EXIT_FAILED
-                break
-            if stop:
-                save(step)
-                progress.close()
-                say(f"interrupted at step {step} of {total}: checkpoint ckpt-{step} written; continue with --resume")
-                code = EXIT_INTERRUPTED
-                break
-            if step % cfg.train.ckpt_every == 0 or step == total:
-                save(step)
+                if bad_streak >= MAX_BAD_STEPS:
+                    save(step)
+                    keys = sorted({k for _, ks in bad_log[-MAX_BAD_STEPS:] for k in ks})
+                    progress.close()
+                    say(f"stopped: {MAX_BAD_STEPS} consecutive steps with a non-finite loss or gradient (steps "
+                        f"{step - MAX_BAD_STEPS + 1}-{step}); clips: {', '.join(keys) or '(gradient only)'}; "
+                        f"checkpoint ckpt-{step} written")
+                    code = EXIT_FAILED
+                    break
+                if stop:
+                    save(step)
+                    progress.close()
+                    say(f"interrupted at step {step} of {total}: checkpoint ckpt-{step} written; continue with "
+                        "--resume")
+                    code = EXIT_INTERRUPTED
+                    break
+                if step % cfg.train.ckpt_every == 0 or step == total:
+                    save(step)
+        except (GwdataError, OSError) as e:
+            # e.g. a clip that cannot be decoded, a full disk: keep what the completed steps learned (one process:
+            # with several, the other ranks cannot join the checkpoint's collectives)
+            progress.close()
+            where = ""
+            if not info.distributed and step > start:
+                save(step, snap)
+                where = f"; checkpoint ckpt-{step} written (continue with --resume)"
+            say(f"stopped at step {step} of {total} by an error: {e}{where}")
+            code = EXIT_FAILED
     progress.close()
     log.close()
     if spec.hooks.get("end") is not None:
