@@ -274,7 +274,8 @@ class StreamAssembler:
             self._frame_failed(j, e, missing)
         valid_share = 1.0
         if imaging.has_distortion(f.distortion):  # pincushion corners show no scene: they carry no depth
-            inside = undistorted_region.valid_mask(f.K, f.distortion, plan, hw, imaging.Undistorter.OVERSAMPLE)
+            inside = undistorted_region.valid_mask(f.K, f.distortion, plan, hw, imaging.Undistorter.oversample_for(r),
+                                                   reduce=r)
             valid_share = undistorted_region.share(inside)
             if depth is not None:
                 depth = np.where(inside, depth, 0).astype(np.float32)

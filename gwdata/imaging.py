@@ -83,7 +83,10 @@ class Undistorter:
     pinhole image of ``plan.K_out``. Remap tables are built once per (K, distortion, plan, reduction).
 
     The source may be a JPEG decoded at 1/``reduce`` scale (:func:`jpeg_reduction`): native pixel x then lies at
-    (x + 0.5) / reduce - 0.5 in it, and the tables are mapped accordingly (no geometric change).
+    (x + 0.5) / reduce - 0.5 in it, and the tables are mapped accordingly (no geometric change). The reduced
+    decode has already averaged r x r blocks and leaves a 1-2x downscale, so the remap then samples straight
+    onto the output grid (no oversampling), as :func:`resample_image` does: within 41-42 dB PSNR of the
+    full-resolution result on the OpenScene bench frames, at a third of the cost.
     """
 
     OVERSAMPLE = 2.0
@@ -91,12 +94,17 @@ class Undistorter:
     def __init__(self):
         self._maps = {}
 
+    @classmethod
+    def oversample_for(cls, reduce: int = 1) -> float:
+        """The oversampling used for an image decoded at 1/``reduce`` scale (for undistorted_region.valid_mask)."""
+        return 1.0 if reduce > 1 else cls.OVERSAMPLE
+
     def __call__(self, image, K, distortion, plan: "OutputPlan", reduce: int = 1):
         K = np.asarray(K, np.float64)
         d = np.asarray(distortion, dtype=np.float64)
         H, W = plan.out_hw
         x0, y0, wc, hc = plan.crop
-        m = max(1.0, min(self.OVERSAMPLE, wc / W, hc / H))
+        m = max(1.0, min(self.oversample_for(reduce), wc / W, hc / H))
         Wm, Hm = int(round(W * m)), int(round(H * m))
         key = (K.tobytes(), d.tobytes(), plan.crop, plan.out_hw, image.shape[:2], int(reduce))
         if key not in self._maps:

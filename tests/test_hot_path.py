@@ -198,3 +198,19 @@ def test_depth_png_bytes_do_not_depend_on_the_input_dtype():
     assert np.max(np.abs(back[ok] - d[ok])) <= clipfmt.DEPTH_TOLERANCE_M + 1e-6
     with pytest.raises(ValueError, match="cannot be stored"):
         clipfmt.encode_depth_png(np.full((2, 2), 300.0, np.float32))
+
+
+def test_reduced_undistortion_blends_no_border_where_the_valid_mask_says_valid(tmp_path):
+    from gwdata import undistorted_region
+
+    pincushion = np.array([0.15, 0.02, 0.0, 0.0, 0.0])
+    plan = imaging.plan_output(K_NUS, (900, 1600), width=224)
+    path = tmp_path / "white.jpg"
+    path.write_bytes(cv2.imencode(".jpg", np.full((900, 1600, 3), 255, np.uint8))[1].tobytes())
+    r = imaging.jpeg_reduction((900, 1600), plan)
+    img, applied = Source.read_image_bgr(path, r)
+    out = imaging.Undistorter()(img, K_NUS, pincushion, plan, reduce=applied)
+    mask = undistorted_region.valid_mask(K_NUS, pincushion, plan, (900, 1600),
+                                         imaging.Undistorter.oversample_for(applied), reduce=applied)
+    assert applied > 1 and 0.5 < mask.mean() < 1.0
+    assert out[mask].min() >= 250 and (out[~mask].min(axis=-1) < 250).mean() > 0.99
