@@ -86,10 +86,15 @@ def project(points_xyz: np.ndarray, T_cam_sensor: np.ndarray, K: np.ndarray, out
 
 
 def resample_nearest(depth: np.ndarray, plan, min_depth: float, max_depth: float) -> np.ndarray:
+    """Nearest native sample of each output pixel centre (rows, then columns: only output samples are touched),
+    cut to (0, max_depth] like the converters' dense depth (NaN and inf fail the comparisons)."""
     x0, y0, wc, hc = plan.crop
     H, W = plan.out_hw
-    d = cv2.resize(np.ascontiguousarray(depth[y0:y0 + hc, x0:x0 + wc]), (W, H), interpolation=cv2.INTER_NEAREST)
-    return np.where((d >= min_depth) & (d <= max_depth), d, 0).astype(np.float32)
+    u = np.minimum(np.rint((np.arange(W) + 0.5) * (wc / W) - 0.5 + x0).astype(np.int64), depth.shape[1] - 1)
+    v = np.minimum(np.rint((np.arange(H) + 0.5) * (hc / H) - 0.5 + y0).astype(np.int64), depth.shape[0] - 1)
+    d = np.take(np.asarray(depth, np.float32)[v], u, axis=1)
+    d[~((d > 0) & (d <= max_depth))] = 0
+    return d
 
 
 def encode(bgr_out: np.ndarray, depth: np.ndarray) -> tuple:
