@@ -121,7 +121,9 @@ def floor_frames(source: str, root: str, source_options: dict) -> list:
                     f = stream[j]
                     hw = tuple(f.image_hw) if f.image_hw is not None else \
                         cls.read_image(f.image_path).shape[:2]
-                    plan = imaging.plan_output(f.K, hw, width=opts.width)
+                    # the converter's own output rule (commits before the shared 16:9 size: native aspect)
+                    size = getattr(opts, "output_size", None)
+                    plan = imaging.plan_output(f.K, hw, width=opts.width, size=size, native=opts.native_res)
                     if f.depth_path is not None:
                         jobs.append(floor.FloorFrame(f.image_path, hw, plan, depth_path=f.depth_path,
                                                      read_depth=_npz_depth))
