@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 import time
 import zipfile
+import zlib
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -198,7 +199,9 @@ class ChunkScanner:
                 continue
             if depth is not None:
                 values.check_depth(item, depth, th, checks, r.depth_hist)
-            if image is not None and depth is not None:
+            tok = meta["frame_tokens"][k]
+            if image is not None and depth is not None and \
+                    (th.align_frame_share <= 1 or zlib.crc32(str(tok).encode()) % th.align_frame_share == 0):
                 motion = _motion(clip, k)
                 scores, tscores, n = alignment.frame_scores(image, depth, clip["intrinsics"][k], self.kind, th,
                                                             motion)

@@ -82,6 +82,7 @@ class Thresholds:
     align_zoom_grid: tuple = (-0.04, 0.04, 0.005)  # searched zooms (start, stop, step)
     align_time_grid: tuple = (-0.1, 0.1, 0.005)   # searched depth-after-image time offsets, s
     align_time_max_s: float = 0.020          # |estimated time offset| beyond this, with a CI excluding 0, fails
+    align_frame_share: int = 1               # score every n-th stored frame (by token hash)
     align_judge_shift_zoom: bool = False     # lidar: shift/zoom are reported only (moving agents and few edges
                                              # leave false peaks); the time offset is judged
 
@@ -108,6 +109,7 @@ _DENSE = replace(
     align_shift_grid_px=2,                   # dense edges are exact: a smaller grid, and beyond it is a failure
     align_zoom_grid=(-0.02, 0.02, 0.005),
     align_time_max_s=0.010,
+    align_frame_share=2,                     # dense frames carry thousands of edge points: half of them suffice
     align_judge_shift_zoom=True,
 )
 

@@ -24,10 +24,12 @@ def check_depth(item: str, depth, th, checks: dict, hist=None):
         checks["values.depth_range"].add(item, FAIL, 0.0, "no valid depth")
         return
     z = depth[valid]
+    zmin = float(z.min())
+    if z.size > 20000:  # a regular subsample: the median and the histogram do not need every pixel
+        z = z[:: z.size // 10000]
     if hist is not None:
         hist.add(z)
     med = float(np.median(z))
-    zmin = float(z.min())
     ratio = min(med / th.depth_median_min_m, th.depth_median_max_m / med)
     st = status_of(ratio, 1.0, "min", th.near_threshold)
     if zmin < th.depth_min_m:
