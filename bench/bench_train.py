@@ -246,9 +246,11 @@ def paper_memory(batch_per_gpu: int = 2, gpus: int = 32) -> dict:
         stages[stage] = {"frames": frames, "static_gib": static / GiB,
                          "activations_gib": batch_per_gpu * act_clip / GiB,
                          "total_gib": (static + batch_per_gpu * act_clip) / GiB,
+                         # backbone.grad_checkpointing: the 48 aggregator blocks keep only their bf16 input
+                         # (the DINOv2 patch embed's blocks are not checkpointed)
                          "with_block_checkpointing_gib": (static + batch_per_gpu * (
-                             frames * (blocks_per_frame * tokens * C * 2 + 2 * per_head_frame)
-                             + fut * per_head_frame)) / GiB}
+                             frames * (2 * b.depth * tokens * C * 2 + (blocks_per_frame - 2 * b.depth) * per_block
+                                       + 2 * per_head_frame) + fut * per_head_frame)) / GiB}
     return {"params": n_params, "params_by_module": counts,
             "per_block_token_bytes": per_block / tokens, "per_block_frame_mib": per_block / 2 ** 20,
             "per_dpt_head_frame_mib": per_head_frame / 2 ** 20, "blocks_per_frame": blocks_per_frame,
@@ -288,7 +290,7 @@ def report(rows, mem, args) -> str:
                   f"head per 518x294 frame",
                   "",
                   f"| stage | frames | weights, grads, AdamW, buckets GiB | activations GiB (batch "
-                  f"{mem['batch_per_gpu']}) | total GiB per GPU | with aggregator/DINO block checkpointing |",
+                  f"{mem['batch_per_gpu']}) | total GiB per GPU | with backbone.grad_checkpointing |",
                   "|---|---|---|---|---|---|"]
         for s, v in mem["stages"].items():
             lines.append(f"| {s} | {v['frames']} | {v['static_gib']:.1f} | {v['activations_gib']:.1f} | "
