@@ -61,25 +61,23 @@ def resize(bgr: np.ndarray, plan, reduce: int) -> np.ndarray:
 
 def project(points_xyz: np.ndarray, T_cam_sensor: np.ndarray, K: np.ndarray, out_hw, min_depth: float,
             max_depth: float) -> np.ndarray:
-    """(N, 3) sensor-frame points -> (H, W) float32 z-buffered depth (nearest point per pixel, 0 = none).
-
-    One 3x4 matrix (K [R | t]) applied in float64, rounding to the nearest pixel centre, range cut on camera z.
-    """
+    """(3, N) sensor-frame points (rows x, y, z) -> (H, W) float32 z-buffered depth (nearest point per pixel,
+    0 = none). One 3x4 matrix (K [R | t]) in float64, rounding to the nearest pixel centre, range cut on z."""
     H, W = int(out_hw[0]), int(out_hw[1])
     M = np.asarray(K, np.float64) @ np.asarray(T_cam_sensor, np.float64)[:3]
-    p = np.asarray(points_xyz, np.float64)
-    uvw = p @ M[:, :3].T + M[:, 3]
-    z = uvw[:, 2]
-    ok = (z >= min_depth) & (z <= max_depth)
-    uvw, z = uvw[ok], z[ok]
-    u = np.rint(uvw[:, 0] / z)
-    v = np.rint(uvw[:, 1] / z)
+    uvw = M[:, :3] @ points_xyz + M[:, 3:]
+    z = uvw[2]
+    ok = np.flatnonzero((z >= min_depth) & (z <= max_depth))
+    z = z[ok]
+    u = np.rint(uvw[0, ok] / z)
+    v = np.rint(uvw[1, ok] / z)
     inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
     pix = (v[inside] * W + u[inside]).astype(np.int64)
     z = z[inside]
-    order = np.argsort(z, kind="stable")  # nearest first; np.unique keeps each pixel's first occurrence
+    order = np.lexsort((z, pix))  # by pixel, then depth: the first of each pixel's run is the nearest
     pix, z = pix[order], z[order]
-    _, first = np.unique(pix, return_index=True)
+    first = np.ones(pix.shape[0], bool)
+    first[1:] = pix[1:] != pix[:-1]
     depth = np.zeros(H * W, np.float32)
     depth[pix[first]] = z[first]
     return depth.reshape(H, W)
@@ -108,7 +106,7 @@ def encode(bgr_out: np.ndarray, depth: np.ndarray) -> tuple:
 
 @dataclass
 class FloorFrame:
-    """One source frame's floor inputs. ``read_points(bytes) -> (N, 3)`` for LiDAR, ``read_depth(path) ->
+    """One source frame's floor inputs. ``read_points(bytes) -> (3, N)`` for LiDAR, ``read_depth(path) ->
     (H, W) metres`` for dense depth (exactly one of the two)."""
     image_path: str
     native_hw: tuple
@@ -133,7 +131,7 @@ def floor_frame(f: FloorFrame, min_depth: float = 1.0, max_depth: float = 150.0)
         if len(clouds) == 1:
             depth = project(clouds[0][0], clouds[0][1], f.plan.K_out, f.plan.out_hw, min_depth, max_depth)
         else:  # several sweeps: one cloud in camera coordinates, one projection
-            pts = np.concatenate([p @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3] for p, T in clouds])
+            pts = np.concatenate([np.asarray(T)[:3, :3] @ p + np.asarray(T)[:3, 3:] for p, T in clouds], axis=1)
             depth = project(pts, np.eye(4), f.plan.K_out, f.plan.out_hw, min_depth, max_depth)
     else:
         depth = resample_nearest(f.read_depth(f.depth_path), f.plan, min_depth, max_depth)
@@ -155,12 +153,15 @@ def time_floor(frames, passes: int = 1, min_depth: float = 1.0, max_depth: float
 # ---------------------------------------------------------------------------------------------- point readers
 
 def nuscenes_points(data: bytes) -> np.ndarray:
-    """``.pcd.bin``: float32 x, y, z, intensity, ring -> (N, 3) view of x, y, z."""
-    return np.frombuffer(data, dtype="<f4").reshape(-1, 5)[:, :3]
+    """``.pcd.bin``: float32 x, y, z, intensity, ring -> (3, N) float64 rows x, y, z."""
+    return np.frombuffer(data, dtype="<f4").reshape(-1, 5)[:, :3].T.astype(np.float64)
 
 
 def pcd_points(data: bytes) -> np.ndarray:
-    """Binary PCD -> (N, 3) float32 x, y, z (header parsed by the project's reader, data viewed in place)."""
+    """Binary PCD -> (3, N) float64 rows x, y, z (header parsed by the project's reader, data viewed in place)."""
     from gwdata.sources import pcd
     rec = pcd.parse_pcd(data)
-    return np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
+    xyz = np.empty((3, rec.shape[0]), np.float64)
+    for i, k in enumerate("xyz"):
+        xyz[i] = rec[k]
+    return xyz
