@@ -304,31 +304,22 @@ def end(model, rank):
     with open(f"{record}-{rank}.json", "w") as f:
         json.dump(seen, f)
 
-cfg = resolve_config("tiny", "1", steps=2, batch_size=2, grad_accum=1)
-sys.exit(train(TrainSpec(data=data, stage="1", cfg=cfg, out=out, workers=0, progress=False,
+cfg = resolve_config("tiny", "1", steps=3, batch_size=2, grad_accum=1)
+sys.exit(train(TrainSpec(data=data, stage="1", cfg=cfg, out=out, workers=0, progress=False, resume=True,
                          hooks={"batch": batch, "end": end})))
 '''
 
 
-def test_two_process_gloo_run_matches_one_process_with_the_same_global_batch(tiny_mix, tmp_path):
+def test_two_process_gloo_resume_matches_one_process_with_the_same_global_batch(tiny_mix, tmp_path):
+    """A 1-process run (batch 2 x 2 accumulation steps) stopped after step 1 is resumed under torchrun by 2 gloo
+    processes (batch 2 each): the ranks read disjoint schedule positions that together are the 1-process run's
+    global batches, end with identical weights, and match an uninterrupted 1-process run to float tolerance."""
     import subprocess
     import sys
 
     from safetensors.torch import load_file
 
-    script = tmp_path / "worker.py"
-    script.write_text(DDP_WORKER)
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-                        str(script), str(tiny_mix.mix), str(tmp_path / "ddp"), str(tmp_path / "rank")],
-                       env=env, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    assert "1 rank" not in r.stdout and "2 ranks x 1 accumulation step = global batch 4" in r.stdout
-    seen = [json.loads((tmp_path / f"rank-{k}.json").read_text()) for k in (0, 1)]
-    w0, w1 = (load_file(str(tmp_path / f"rank-{k}.safetensors")) for k in (0, 1))
-
-    single = {}
-    positions = []
+    single, positions = {}, []
 
     def end(model, rank):
         single.update({k: v.detach().clone() for k, v in model.state_dict().items()})
@@ -336,19 +327,40 @@ def test_two_process_gloo_run_matches_one_process_with_the_same_global_batch(tin
     def batch(step, micro, b):
         positions.append([step, micro, [m["mix_position"] for m in b["meta"]]])
 
-    assert train(_spec(tiny_mix.mix, "1", tmp_path / "one", 2, batch_size=2, grad_accum=2,
+    assert train(_spec(tiny_mix.mix, "1", tmp_path / "one", 3, batch_size=2, grad_accum=2,
                        hooks={"batch": batch, "end": end})) == 0
-    for step in (1, 2):
+
+    def stop(step, micro, b):
+        if step == 1 and micro == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    run = tmp_path / "ddp"
+    assert train(_spec(tiny_mix.mix, "1", run, 3, batch_size=2, grad_accum=2, hooks={"batch": stop})) == 130
+    script = tmp_path / "worker.py"
+    script.write_text(DDP_WORKER)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                        str(script), str(tiny_mix.mix), str(run), str(tmp_path / "rank")],
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "2 ranks x 1 accumulation step = global batch 4" in r.stdout and "resuming after step 1" in r.stdout
+    seen = [json.loads((tmp_path / f"rank-{k}.json").read_text()) for k in (0, 1)]
+    w0, w1 = (load_file(str(tmp_path / f"rank-{k}.safetensors")) for k in (0, 1))
+    for step in (2, 3):
         p0 = [p for s, _, p, _ in seen[0] if s == step][0]
         p1 = [p for s, _, p, _ in seen[1] if s == step][0]
         assert not set(p0) & set(p1)  # disjoint schedule positions per rank ...
-        # ... which together are the single process's global batch (its two micro-batches)
+        # ... which together are the 1-process run's global batch of that step (its two micro-batches)
         assert p0 + p1 == [q for s, _, p in positions if s == step for q in p]
     for k in w0:
         assert torch.equal(w0[k], w1[k]), k  # DDP keeps the ranks identical
         torch.testing.assert_close(w0[k], single[k], rtol=1e-4, atol=1e-5)
+    ref, got = _metrics(tmp_path / "one"), _metrics(run)
+    assert [x["step"] for x in got] == [1, 2, 3]
+    for a, b in zip(ref, got):
+        assert b["loss"] == pytest.approx(a["loss"], rel=1e-5)
     # rank 0 wrote the checkpoint, with both ranks' RNG states
-    assert len(ckpt.load_state(tmp_path / "ddp" / "ckpt-2")["rng"]) == 2
+    assert len(ckpt.load_state(run / "ckpt-3")["rng"]) == 2
 
 
 def test_config_file_then_options_then_set(tmp_path):
