@@ -391,3 +391,30 @@ def test_an_error_mid_run_keeps_the_completed_steps(tiny_mix, tmp_path):
     assert state["step"] == 2 and state["loader"]["consumed_samples"] == 4
     assert train(_spec(tiny_mix.datasets["openscene"], "2-world", out, 4, resume=True)) == 0
     assert [r["step"] for r in _metrics(out)] == [1, 2, 3, 4]
+
+
+def test_stage1_from_an_official_layout_checkpoint(tiny_mix, tmp_path):
+    """--pretrained goes through gwmodel.load_pretrained: a state dict in the official layout (here written from a
+    tiny model, with a training wrapper's prefix and a track head) is loaded and reported; a shape mismatch is
+    bad input before any step."""
+    import gwmodel
+
+    cfg = resolve_config("tiny", "1")
+    torch.manual_seed(5)
+    src = gwmodel.build_model(cfg).state_dict()
+    official = {f"module.{k}": v for k, v in src.items() if k.startswith(("aggregator.", "camera_head.",
+                                                                          "depth_head.", "point_head."))}
+    official["module.track_head.fnet.weight"] = torch.zeros(3)
+    path = tmp_path / "official.pth"
+    torch.save(official, path)
+    r = _run_cli("--data", tiny_mix.mix, "--stage", "1", "--out", tmp_path / "run", "--steps", 1,
+                 "--pretrained", path)
+    assert r.exit_code == 0, r.output
+    assert f"pretrained: {path}" in r.output and f"loaded {len(official) - 1} tensors" in r.output
+    assert "ignored 1 (track head)" in r.output
+    k = next(k for k in official if k.endswith("camera_token"))
+    official[k] = torch.zeros(1, 2, 1, 8)
+    torch.save(official, path)
+    r = _run_cli("--data", tiny_mix.mix, "--stage", "1", "--out", tmp_path / "run2", "--steps", 1,
+                 "--pretrained", path)
+    assert r.exit_code == 2 and "camera_token" in r.output and not (tmp_path / "run2" / "run.json").exists()

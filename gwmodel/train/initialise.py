@@ -101,15 +101,24 @@ def load_stage3(model: torch.nn.Module, world_path, plan_path) -> list:
 
 
 def load_pretrained(model: torch.nn.Module, path) -> list:
-    """The official checkpoint through :func:`gwmodel.load_pretrained`; returns its report as lines."""
+    """The official checkpoint through :func:`gwmodel.load_pretrained`; returns its report as lines.
+
+    Refused (GwdataError) when a backbone/head tensor has another shape (another config: the official weights fit
+    ``--config paper``) or when nothing at all was loaded.
+    """
     import gwmodel
 
     p = Path(path)
     if not p.is_file():
         raise GwdataError("--pretrained file does not exist", p)
     report = gwmodel.load_pretrained(model, p)
-    if hasattr(report, "lines"):
-        body = report.lines() if callable(report.lines) else report.lines
-    else:
-        body = str(report).splitlines()
-    return [f"pretrained: {p}"] + [f"  {x}" for x in body]
+    if report.mismatched:
+        key, got, want = report.mismatched[0]
+        raise GwdataError(f"--pretrained tensor {key} has shape {tuple(got)}, the model {tuple(want)} "
+                          f"({len(report.mismatched)} such tensors): official weights fit --config paper", p)
+    if not report.loaded:
+        raise GwdataError("--pretrained holds no aggregator/camera/depth/point tensor of this model", p)
+    lines = [f"pretrained: {p}", f"  {report.summary()}"]
+    if report.missing:
+        lines.append(f"  not in the checkpoint (left at initialisation): {_prefixes(report.missing)}")
+    return lines

@@ -240,6 +240,30 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
         say(f"run already finished: {resume_ck.name} is step {start} of {total}; nothing to do")
         return EXIT_OK
 
+    # --- model and its initialisation (before anything is written: a checkpoint that does not fit is bad input)
+    dd.seed_everything(spec.seed)  # the same initial weights on every rank
+    model = gwmodel.build_model(cfg)
+    init_lines = []
+    if state is None:
+        if stage == "3" and spec.init:
+            from .initialise import load_stage3
+            init_lines = load_stage3(model, spec.init[0], spec.init[1])
+        elif spec.init:
+            from .initialise import load_init
+            init_lines = load_init(model, spec.init[0])
+        elif spec.pretrained:
+            from .initialise import load_pretrained
+            init_lines = load_pretrained(model, spec.pretrained)
+        else:
+            hint = {"1": "--pretrained OFFICIAL.pth", "2-world": "--init STAGE1_RUN", "2-plan": "--init STAGE1_RUN",
+                    "3": "--init WORLD_RUN --init PLAN_RUN"}[stage]
+            init_lines = [f"init: training from scratch (random weights; the paper's recipe starts from {hint})"]
+    else:
+        model.load_state_dict(ckpt.load_tensors(resume_ck), strict=True)
+        init_lines = [f"resume: from {resume_ck} (step {start} of {total})"]
+        if spec.init or spec.pretrained:
+            init_lines.append("  --init/--pretrained are ignored on --resume (the weights come from the checkpoint)")
+
     # --- the run folder and the stage's data (rank 0 writes, the others wait) --------------------------------
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -265,29 +289,6 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
             raise GwdataError(f"--resume: {e}; the training data changed since this run started", data.mix_path) \
                 from None
 
-    # --- model and its initialisation ------------------------------------------------------------------------
-    dd.seed_everything(spec.seed)  # the same initial weights on every rank
-    model = gwmodel.build_model(cfg)
-    init_lines = []
-    if state is None:
-        if stage == "3" and spec.init:
-            from .initialise import load_stage3
-            init_lines = load_stage3(model, spec.init[0], spec.init[1])
-        elif spec.init:
-            from .initialise import load_init
-            init_lines = load_init(model, spec.init[0])
-        elif spec.pretrained:
-            from .initialise import load_pretrained
-            init_lines = load_pretrained(model, spec.pretrained)
-        else:
-            hint = {"1": "--pretrained OFFICIAL.pth", "2-world": "--init STAGE1_RUN", "2-plan": "--init STAGE1_RUN",
-                    "3": "--init WORLD_RUN --init PLAN_RUN"}[stage]
-            init_lines = [f"init: training from scratch (random weights; the paper's recipe starts from {hint})"]
-    else:
-        model.load_state_dict(ckpt.load_tensors(resume_ck), strict=True)
-        init_lines = [f"resume: from {resume_ck} (step {start} of {total})"]
-        if spec.init or spec.pretrained:
-            init_lines.append("  --init/--pretrained are ignored on --resume (the weights come from the checkpoint)")
     model.to(info.device)
     model.train()
     opt, sched = build_optimizer(model, cfg, stage)
