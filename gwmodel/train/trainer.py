@@ -326,7 +326,8 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
         f"step{'s' if A > 1 else ''} = global batch {G}")
     say(f"steps: {total} ({total * G} clips, {total * G / ds.mix.epoch_clips:.2f} epochs of {ds.mix.epoch_clips})"
         + (f", resuming after step {start}" if start else ""))
-    say(f"optimiser: AdamW lr {peak:g} (warmup {min(o.warmup_steps, max(total - 1, 0))} steps, cosine to "
+    warm = min(o.warmup_steps, max(total - 1, 0))
+    say(f"optimiser: AdamW lr {peak:g} (warmup {warm} step{'s' if warm != 1 else ''}, cosine to "
         f"{peak * o.min_lr_ratio:g}), weight decay {o.weight_decay:g}, betas {tuple(o.betas)}, grad clip "
         f"{o.grad_clip:g}; {'bf16 autocast' if cuda else 'fp32'} on {info.device.type}"
         + (", gradient checkpointing" if cfg.backbone.grad_checkpointing else ""))
