@@ -71,8 +71,8 @@ def main():
     want = a.sources.split(",")
     cases = [(k, *v) for k, v in cases.items() if v[0] in want]
     res = convbench.rounds(__file__, cases, a.repeat)
-    convbench.report(res, {"ParallelDomain": "640×480 RGBA PNG + depth npz → 518×392",
-                           "RealDriveSim": "2048×1024 RGBA PNG + depth npz → 518×252"}, a.repeat)
+    convbench.report(res, {"ParallelDomain": "640×480 RGBA PNG + depth npz",
+                           "RealDriveSim": "2048×1024 RGBA PNG + depth npz"}, a.repeat)
 
 
 if __name__ == "__main__":

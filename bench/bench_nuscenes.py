@@ -67,7 +67,7 @@ def main():
     label = "nuScenes"
     res = convbench.rounds(__file__, [(label, "nuscenes", str(root), SOURCE_OPTIONS, ("nuscenes.nuscenes",))],
                            a.repeat)
-    convbench.report(res, {label: f"1600×900 JPEG + {n_pts}-point `.pcd.bin` → 518×294, {CAMERA}"}, a.repeat)
+    convbench.report(res, {label: f"1600×900 JPEG + {n_pts}-point `.pcd.bin`, {CAMERA}"}, a.repeat)
 
 
 if __name__ == "__main__":

@@ -64,7 +64,7 @@ def main():
     label = "OpenScene"
     res = convbench.rounds(__file__, [(label, "openscene", str(root), {"split": "mini", "cameras": a.cameras,
                                                                         "scene_filter": None}, ())], a.repeat)
-    convbench.report(res, {label: f"1920×1080 distorted JPEG + {n_pts}-point PCD → 518×294, {a.cameras}"},
+    convbench.report(res, {label: f"1920×1080 distorted JPEG + {n_pts}-point PCD, {a.cameras}"},
                      a.repeat)
 
 

@@ -158,7 +158,7 @@ def child_floor(source: str, root: str, source_options: dict) -> dict:
     opts = ClipOptions()
     frames = floor_frames(source, root, source_options)
     r = floor.time_floor(frames, passes=1, min_depth=opts.min_depth, max_depth=opts.max_depth)
-    return dict(r, maxrss_mb=peak_rss_mb())
+    return dict(r, maxrss_mb=peak_rss_mb(), out_hw=list(frames[0].plan.out_hw) if frames else None)
 
 
 # ---------------------------------------------------------------------------------------------- parent
@@ -217,7 +217,9 @@ def report(res: dict, notes: dict, repeat: int) -> None:
                   f"{flo[0]['frames']})", file=sys.stderr)
         ratio = [_ms(c, "worker_cpu") / _ms(f, "cpu_seconds") for c, f in zip(conv, flo)]
         start = [c["startup_cpu"] + c["import_cpu"] for c in conv]
-        print(f"| {label} | {notes.get(label, '')} | {n} | {_spread([_ms(f, 'cpu_seconds') for f in flo])} | "
+        hw = flo[0].get("out_hw")
+        io = notes.get(label, "") + (f" → {hw[1]}×{hw[0]}" if hw else "")
+        print(f"| {label} | {io} | {n} | {_spread([_ms(f, 'cpu_seconds') for f in flo])} | "
               f"{_spread([_ms(c, 'worker_cpu') for c in conv])} | **{_spread(ratio)}** | "
               f"{_spread([_ms(c, 'cpu') + 1000 * c['import_cpu'] / c['frames'] for c in conv])} | "
               f"{_spread(start)} | {_spread([_ms(c, 'pack_cpu') for c in conv])} | "
