@@ -418,3 +418,18 @@ def test_stage1_from_an_official_layout_checkpoint(tiny_mix, tmp_path):
     r = _run_cli("--data", tiny_mix.mix, "--stage", "1", "--out", tmp_path / "run2", "--steps", 1,
                  "--pretrained", path)
     assert r.exit_code == 2 and "camera_token" in r.output and not (tmp_path / "run2" / "run.json").exists()
+
+
+def test_checkpoints_keep_the_last_n_and_latest_names_the_newest(tmp_path):
+    state = {"format": ckpt.STATE_FORMAT, "step": 0}
+    for step in range(1, 6):
+        ckpt.write_checkpoint(tmp_path, step, {"w": torch.full((2,), float(step))}, dict(state, step=step), 3)
+    assert [s for s, _ in ckpt.checkpoints(tmp_path)] == [3, 4, 5]
+    assert ckpt.resolve_checkpoint(tmp_path).name == "ckpt-5"
+    # reaching a step again (a resume from an older checkpoint) replaces that folder whole
+    ckpt.write_checkpoint(tmp_path, 4, {"w": torch.zeros(2)}, dict(state, step=4), 3)
+    assert ckpt.resolve_checkpoint(tmp_path).name == "ckpt-4"
+    assert torch.equal(ckpt.load_tensors(tmp_path / "ckpt-4")["w"], torch.zeros(2))
+    assert not list(tmp_path.glob(".ckpt-*"))
+    with pytest.raises(Exception, match="not a checkpoint folder"):
+        ckpt.resolve_checkpoint(tmp_path / "ckpt-9")
