@@ -11,9 +11,9 @@ Sections, each measured in this one run on the same converted synthetic scenes:
   checked) against v1 (the same byte-range reads and the same decoder, no CRC), interleaved v1, v2, v1, v2 ...
   for ``--runs`` runs; reports each run's ratio, the median and the spread.
 - ``checksum``: the share of v2 read time spent in ``zlib.crc32`` (timed alone over the same member bytes).
-- ``convert``: conversion CPU seconds per source frame (``time.process_time``) of the nuScenes runner with
-  one worker against bench/bench_nuscenes.py's floor (decode + resize + encode JPEG, encode depth PNG, read the
-  LiDAR file), both in fresh processes on bench_nuscenes.py's native 1600x900 fixture.
+- ``convert``: worker CPU time per source frame of the nuScenes runner with one worker, v2 and (with
+  ``--v1-tree``) v1, against the shared floor (bench/floor.py, bench/README.md), interleaved rounds in fresh
+  processes through bench/convbench.py on bench_nuscenes.py's native 1600x900 fixture.
 - ``rss``: peak RSS of ``gwdata convert`` (parent: scheduling, packing, the streamed index and manifest; workers:
   scene assembly) on the tiny toy source (tests/toy_source.py ``toy-tiny``) at 10^3, 10^4 and 10^5 clips.
 
@@ -140,25 +140,32 @@ def section_checksum(ds) -> dict:
             "mb": sum(len(v) for m in data for v in m.values()) / 1e6}
 
 
-def child_cpu(kind: str, root: str) -> dict:
-    """In a fresh process: the bench_nuscenes row with wall time replaced by this process's CPU time."""
-    mod = _bench_nuscenes()
-    mod.time.perf_counter = time.process_time  # this process only: every timed span becomes CPU seconds
-    return mod.child_convert(root) if kind == "convert" else mod.child_floor(root)
+def section_convert(fixture: Path, repeat: int, v1_tree) -> dict:
+    """Interleaved rounds of (v1 runner, v2 runner, floor) through bench/convbench.py: worker CPU time per frame
+    of one-worker conversions and of bench/floor.py on the same frames. ``v1_tree``: a checkout of the v1 code
+    (e.g. ``git archive 4fa48aa | tar -x -C DIR``); bench/convbench.py, floor.py and bench_nuscenes.py are copied
+    into it so both runners are timed by the same harness."""
+    from bench import convbench
 
-
-def section_convert(fixture: Path, repeat: int) -> dict:
-    best = {}
-    for _ in range(repeat):
-        for kind in ("convert", "floor"):
-            r = subprocess.run([sys.executable, __file__, "--child", kind, str(fixture)], check=True,
-                               stdout=subprocess.PIPE, text=True, cwd=REPO)
-            res = json.loads(r.stdout.strip().splitlines()[-1])
-            key = "worker_seconds" if kind == "convert" else "seconds"
-            per = res[key] / res["frames"]
-            best[kind] = min(best.get(kind, per), per)
-    return {"convert_ms": 1e3 * best["convert"], "floor_ms": 1e3 * best["floor"],
-            "ratio": best["convert"] / best["floor"]}
+    bn = _bench_nuscenes()
+    scripts = {"v2": str(REPO / "bench" / "bench_nuscenes.py")}
+    if v1_tree:
+        for f in ("convbench.py", "floor.py", "bench_nuscenes.py", "__init__.py"):
+            if (REPO / "bench" / f).exists():
+                shutil.copy(REPO / "bench" / f, Path(v1_tree) / "bench" / f)
+        scripts = {"v1": str(Path(v1_tree) / "bench" / "bench_nuscenes.py"), **scripts}
+    res = {k: [] for k in scripts}
+    floors = []
+    for k in range(repeat):
+        for name, script in scripts.items():
+            r = convbench.run_child(script, "convert", "nuscenes", str(fixture), bn.SOURCE_OPTIONS,
+                                    ("nuscenes.nuscenes",))
+            res[name].append(1e3 * r["worker_cpu"] / r["frames"])
+        f = convbench.run_child(scripts["v2"], "floor", "nuscenes", str(fixture), bn.SOURCE_OPTIONS)
+        floors.append(1e3 * f["cpu_seconds"] / f["frames"])
+        print(f"round {k + 1}: " + ", ".join(f"{n} {v[-1]:.1f}" for n, v in res.items()) +
+              f", floor {floors[-1]:.1f} ms/frame", file=sys.stderr)
+    return {"floor": floors, **res}
 
 
 def child_rss(n_clips: int, workers: int) -> dict:
@@ -202,12 +209,11 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3, help="convert/floor runs (best kept)")
     ap.add_argument("--rss-clips", default="1000,10000,100000")
     ap.add_argument("--rss-workers", type=int, default=2)
+    ap.add_argument("--v1-tree", default=None, help="a checkout of the v1 code for the convert section")
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        kind = args.child[0]
-        res = child_rss(int(args.child[1]), int(args.child[2])) if kind == "rss" else child_cpu(kind, args.child[1])
-        print(json.dumps(res))
+        print(json.dumps(child_rss(int(args.child[1]), int(args.child[2]))))
         return
     sections = set(args.sections.split(","))
     fixture = Path(args.fixture)
@@ -216,7 +222,7 @@ def main(argv=None):
     print(f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}; commit "
           f"{commit}; load average {os.getloadavg()[0]:.1f}")
     if sections & {"bytes", "loader", "checksum", "convert"}:
-        _bench_nuscenes().write_fixture(fixture, args.samples, 1440)
+        _bench_nuscenes().write_fixture(fixture, args.samples, 1084)
     tmp = Path(tempfile.mkdtemp(prefix="bench_storage_"))
     try:
         if sections & {"bytes", "loader", "checksum"}:
@@ -243,12 +249,19 @@ def main(argv=None):
             print(f"\nchecksum: crc32 over the {c['mb']:.1f} MB a full v2 pass reads takes {1e3 * c['crc_s']:.1f} ms "
                   f"of the pass's {1e3 * c['read_s']:.0f} ms: {100 * c['share']:.2f} % of read time")
         if "convert" in sections:
-            c = section_convert(fixture, args.repeat)
-            print(f"\nconvert (nuScenes, 1 worker, CPU time per source frame, best of {args.repeat}): runner "
-                  f"{c['convert_ms']:.1f} ms, floor {c['floor_ms']:.1f} ms: {c['ratio']:.2f}x the floor")
+            c = section_convert(fixture, args.repeat, args.v1_tree)
+            fl = c.pop("floor")
+            print(f"\nconvert (nuScenes 1600x900 -> 518 wide, 1 worker, worker CPU ms per source frame, median "
+                  f"(min-max) of {args.repeat} interleaved rounds): floor {statistics.median(fl):.1f} "
+                  f"({min(fl):.1f}-{max(fl):.1f})")
+            for name, v in c.items():
+                q = [x / f for x, f in zip(v, fl)]
+                print(f"- {name}: {statistics.median(v):.1f} ({min(v):.1f}-{max(v):.1f}) ms/frame, "
+                      f"{statistics.median(q):.2f}x the floor ({min(q):.2f}-{max(q):.2f})")
         if "rss" in sections:
             rows = section_rss([int(x) for x in args.rss_clips.split(",")], args.rss_workers)
-            print(f"\n| clips | parent peak RSS MB | worker peak RSS MB | index MB | seconds |\n|---:|---:|---:|---:|---:|")
+            print("\n| clips | parent peak RSS MB | worker peak RSS MB | index MB | seconds |\n"
+                  "|---:|---:|---:|---:|---:|")
             for r in rows:
                 print(f"| {r['clips']} | {r['parent_mb']:.0f} | {r['worker_mb']:.0f} | {r['index_mb']:.2f} | "
                       f"{r['seconds']:.0f} |")
