@@ -10,7 +10,8 @@ Sections (``--only`` picks some):
   attention). The heads (camera + depth + points; world model + planner) are timed separately on detached
   aggregator outputs. Rows are interleaved (stack, aggregator, heads, stack, ...) so that load from other users
   hits all alike; the table gives medians and the ratio of medians. Peak memory: the peak resident set of a
-  fresh subprocess per row above its resident set before the step (CPU; there is no allocator counter).
+  fresh subprocess per row above its peak before the first step, i.e. with model and inputs built (CPU; there
+  is no allocator counter).
 - ``stream``: ``tiny`` inference (no grad) at 224x126: the cost of adding frame n to a stream (KV cache of
   n - 1 frames) against re-running the causal batch forward on all n frames, n = 4, 8, 16.
 
@@ -90,21 +91,22 @@ def _measure(kind: str, H: int, W: int, repeat: int, threads: int) -> dict:
         with torch.no_grad():
             layers, psi = model.aggregator(x)
         layers = [None if t is None else t.clone().requires_grad_() for t in layers]
-        ego = model.ego_encoder(torch.randn(B, 10), torch.ones(B, 10, dtype=torch.bool))
+        status = torch.randn(B, 10)
 
         def step():
             if kind == "heads":
                 out = model._geometry_heads(layers, psi, (H, W))
                 loss = sum(p.sum() for p in model.camera_head(layers)) + sum(v.sum() for v in out.values())
             else:
+                ego = model.ego_encoder(status, torch.ones(B, 10, dtype=torch.bool))
                 fut = model._future(layers, psi, (H, W), ego)
                 plan = model._plan(layers, ego, fut["q_fut"])
                 loss = fut["future_depth"].sum() + plan["trajectory"].sum() + plan["scores"].sum()
             loss.backward()
     else:
         raise ValueError(kind)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # model and inputs built, nothing run yet
     step()  # warm-up (kernels, caches)
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     times = []
     for _ in range(repeat):
         t = time.perf_counter()

@@ -7,7 +7,7 @@ backbone and heads equal the official StreamVGGT / VGGT layout (``aggregator.*``
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import List, Optional
 
 import torch
@@ -32,7 +32,6 @@ class StreamState:
     key_frames: Optional[Tensor] = None
     global_kv: Optional[list] = None
     camera_kv: Optional[list] = None
-    meta: dict = field(default_factory=dict)
 
     @property
     def cached_frames(self) -> int:
