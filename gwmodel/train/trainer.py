@@ -379,7 +379,7 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
                     batches.append(b)
                     n_global += n
                 t_data = time.perf_counter() - t0
-                sums, n_local, bad_keys = {}, 0, []
+                sums, bad_keys = {}, []
                 for a, batch in enumerate(batches):
                     keys = [m["key"] for m in batch["meta"]]
                     real = sum(1 for m in batch["meta"] if not m.get("mix_padding", False))
@@ -401,15 +401,16 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
                         # a non-finite loss is still back-propagated, so every rank's gradient all-reduce runs in
                         # step; the step is then skipped on every rank and its gradients are discarded
                         (res.total * scale).backward()
-                    if real:
-                        n_local += real
-                        for k, v in [("loss", res.total.detach())] + [(f"loss/{t}", x.detach())
-                                                                        for t, x in res.terms.items()]:
-                            sums[k] = sums.get(k, 0.0) + float(v) * real
-                        for k, v in res.errors.items():
-                            if math.isfinite(v):
-                                s, c = sums.get(k, (0.0, 0))
-                                sums[k] = (s + v * real, c + real)
+                    # (clip-weighted sum, clips) per logged value; every rank has the same names, so the
+                    # cross-rank reduction lines up (a padding-only batch adds zeros)
+                    for k, v in [("loss", res.total.detach())] + [(f"loss/{t}", x.detach())
+                                                                    for t, x in res.terms.items()]:
+                        s0, c0 = sums.get(k, (0.0, 0))
+                        sums[k] = (s0 + (float(v) * real if real else 0.0), c0 + real)
+                    for k, v in res.errors.items():
+                        ok = bool(real) and math.isfinite(v)
+                        s0, c0 = sums.get(k, (0.0, 0))
+                        sums[k] = (s0 + (v * real if ok else 0.0), c0 + (real if ok else 0))
                 flags = dd.all_max(info, [1.0 if bad_keys else 0.0, 1.0 if signals.signum is not None else 0.0])
                 bad, stop = flags[0] > 0, flags[1] > 0
                 grad_norm = None
@@ -433,13 +434,7 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
                 record = None
                 if log_now or hook_step is not None:
                     names = sorted(sums)
-                    vals, cnts = [], []
-                    for k in names:
-                        v = sums[k]
-                        if isinstance(v, tuple):
-                            vals.append(v[0]), cnts.append(v[1])
-                        else:
-                            vals.append(v), cnts.append(n_local)
+                    vals, cnts = [sums[k][0] for k in names], [sums[k][1] for k in names]
                     if info.distributed and log_now:
                         red = dd.all_mean(info, vals + cnts)
                         vals, cnts = red[:len(names)], red[len(names):]
