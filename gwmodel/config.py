@@ -17,7 +17,7 @@ import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 PATCH_EMBEDS = ("conv", "dinov2_vitl14_reg")
 # The DINOv2 ViT-L/14 patch embed fixes the token width (VGGT: only the conv embed respects embed_dim).

@@ -13,7 +13,8 @@ def test_presets_validate_and_differ():
     sizes = {n: gwmodel.preset(n).backbone.embed_dim for n in ("tiny", "small", "paper")}
     assert sizes == {"tiny": 64, "small": 384, "paper": 1024}
     paper = gwmodel.preset("paper")
-    assert paper.backbone.patch_embed == "dinov2_vitl14_reg" and paper.backbone.intermediate_layer_idx == [4, 11, 17, 23]
+    assert paper.backbone.patch_embed == "dinov2_vitl14_reg"
+    assert paper.backbone.intermediate_layer_idx == [4, 11, 17, 23]
     assert (paper.heads.dpt_features, paper.heads.dpt_out_channels, paper.heads.camera_trunk_depth) == \
         (256, [256, 512, 1024, 1024], 4)
     assert (paper.world.num_chunks, paper.world.num_latents) == (4, 64)
