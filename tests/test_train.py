@@ -231,7 +231,7 @@ def test_nan_batch_is_skipped_and_three_in_a_row_stop(tiny_mix, tmp_path):
         return hook
 
     out = tmp_path / "nan"
-    code = train(_spec(tiny_mix.mix, "1", out, 6, hooks={"batch": poison({2, 4, 5, 6})}))
+    code = train(_spec(tiny_mix.mix, "2-world", out, 6, hooks={"batch": poison({2, 4, 5, 6})}))
     assert code == 1
     recs = {r["step"]: r for r in _metrics(out)}
     assert recs[2]["skipped"] and recs[2]["loss"] is None and len(recs[2]["bad_keys"]) == 2
@@ -304,16 +304,17 @@ def end(model, rank):
     with open(f"{record}-{rank}.json", "w") as f:
         json.dump(seen, f)
 
-cfg = resolve_config("tiny", "1", steps=3, batch_size=2, grad_accum=1)
-sys.exit(train(TrainSpec(data=data, stage="1", cfg=cfg, out=out, workers=0, progress=False, resume=True,
+cfg = resolve_config("tiny", "2-world", steps=3, batch_size=2, grad_accum=1)
+sys.exit(train(TrainSpec(data=data, stage="2-world", cfg=cfg, out=out, workers=0, progress=False, resume=True,
                          hooks={"batch": batch, "end": end})))
 '''
 
 
 def test_two_process_gloo_resume_matches_one_process_with_the_same_global_batch(tiny_mix, tmp_path):
-    """A 1-process run (batch 2 x 2 accumulation steps) stopped after step 1 is resumed under torchrun by 2 gloo
-    processes (batch 2 each): the ranks read disjoint schedule positions that together are the 1-process run's
-    global batches, end with identical weights, and match an uninterrupted 1-process run to float tolerance."""
+    """A 1-process 2-world run on the 10:10:1:1 mix (batch 2 x 2 accumulation steps) stopped after step 1 is
+    resumed under torchrun by 2 gloo processes (batch 2 each): the ranks read disjoint schedule positions that
+    together are the 1-process run's global batches, end with identical weights, and match an uninterrupted
+    1-process run to float tolerance."""
     import subprocess
     import sys
 
@@ -327,7 +328,7 @@ def test_two_process_gloo_resume_matches_one_process_with_the_same_global_batch(
     def batch(step, micro, b):
         positions.append([step, micro, [m["mix_position"] for m in b["meta"]]])
 
-    assert train(_spec(tiny_mix.mix, "1", tmp_path / "one", 3, batch_size=2, grad_accum=2,
+    assert train(_spec(tiny_mix.mix, "2-world", tmp_path / "one", 3, batch_size=2, grad_accum=2,
                        hooks={"batch": batch, "end": end})) == 0
 
     def stop(step, micro, b):
@@ -335,7 +336,7 @@ def test_two_process_gloo_resume_matches_one_process_with_the_same_global_batch(
             os.kill(os.getpid(), signal.SIGINT)
 
     run = tmp_path / "ddp"
-    assert train(_spec(tiny_mix.mix, "1", run, 3, batch_size=2, grad_accum=2, hooks={"batch": stop})) == 130
+    assert train(_spec(tiny_mix.mix, "2-world", run, 3, batch_size=2, grad_accum=2, hooks={"batch": stop})) == 130
     script = tmp_path / "worker.py"
     script.write_text(DDP_WORKER)
     env = dict(os.environ, OMP_NUM_THREADS="1")
