@@ -114,7 +114,7 @@ def discover(path) -> tuple:
     if (p / MANIFEST_NAME).exists():
         return None, [p / MANIFEST_NAME], None
     found, mixes = [], []
-    for root, dirs, files in os.walk(p):
+    for root, dirs, files in os.walk(p, followlinks=True):  # the depth limit bounds link cycles
         depth = len(Path(root).relative_to(p).parts)
         dirs[:] = sorted(d for d in dirs if not d.startswith(".") and depth < SEARCH_DEPTH)
         if MANIFEST_NAME in files:
