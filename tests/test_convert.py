@@ -407,3 +407,18 @@ def test_stale_temps_only_the_projects_own(raw, tmp_path):
     convert("toy", str(raw), out, OPTS, {"split": None}, workers=1, progress=False)
     assert not any(f.exists() for f in ours) and all(f.exists() for f in theirs)
     assert remove_stale_temps(out / "mine", ["*.tar"]) == [out / "mine" / f"data.tar.tmp-{dead}"]
+
+
+def test_shards_are_hard_links_of_the_parts_or_copies_without_links(raw, converted, tmp_path, monkeypatch):
+    out, _ = converted
+    shard = next((out / "shards").iterdir())
+    assert os.path.samefile(shard, out / ".gwdata" / "parts" / shard.name)  # stored once on disk
+
+    def no_links(*_a, **_k):
+        raise OSError("hard links not supported here")
+
+    monkeypatch.setattr(os, "link", no_links)
+    copied = tmp_path / "copied"
+    convert("toy", str(raw), copied, OPTS, {"split": "train"}, workers=1, progress=False)
+    _assert_same_output(out, copied)
+    assert all(p.stat().st_nlink == 1 for p in (copied / "shards").iterdir())
