@@ -58,7 +58,8 @@ def main():
     ap.add_argument("--pd-scenes", type=int, default=3)
     ap.add_argument("--rds-scenes", type=int, default=3)
     ap.add_argument("--sources", default="paralleldomain,realdrivesim")
-    ap.add_argument("--repeat", type=int, default=5, help="interleaved rounds of (convert, floor) per source")
+    ap.add_argument("--repeat", type=int, default=5,
+                    help="fresh processes per source, each 2 alternating (convert, floor) pairs")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:

@@ -55,7 +55,7 @@ def main():
     ap.add_argument("--data", default=str(REPO / "bench_out" / "nuscenes_native"))
     ap.add_argument("--samples", type=int, default=40, help="keyframes of the one scene (a real scene has ~40)")
     ap.add_argument("--lidar-azimuth", type=int, default=1084, help="32 rings x this (~34k points like nuScenes)")
-    ap.add_argument("--repeat", type=int, default=5, help="interleaved rounds of (convert, floor)")
+    ap.add_argument("--repeat", type=int, default=5, help="fresh processes, each 2 alternating (convert, floor) pairs")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:

@@ -51,7 +51,7 @@ def main():
     ap.add_argument("--cameras", default="CAM_F0")
     ap.add_argument("--lidar-channels", type=int, default=64)
     ap.add_argument("--lidar-azimuth", type=int, default=2048)
-    ap.add_argument("--repeat", type=int, default=5, help="interleaved rounds of (convert, floor)")
+    ap.add_argument("--repeat", type=int, default=5, help="fresh processes, each 2 alternating (convert, floor) pairs")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:

@@ -77,8 +77,8 @@ def child_convert(source: str, root: str, source_options: dict, preload=()) -> d
                 acc[name][1] += time.perf_counter() - t
         return wrapper
 
-    runner.convert_scene = timed("worker", runner.convert_scene)
-    runner._pack = timed("pack", runner._pack)
+    orig = runner.convert_scene, runner._pack
+    runner.convert_scene, runner._pack = timed("worker", orig[0]), timed("pack", orig[1])
     out = tempfile.mkdtemp(prefix=f"bench_{source}_")
     try:
         c, t = time.process_time(), time.perf_counter()
@@ -87,6 +87,7 @@ def child_convert(source: str, root: str, source_options: dict, preload=()) -> d
         cpu, wall = time.process_time() - c, time.perf_counter() - t
         out_bytes = sum(p.stat().st_size for p in Path(out).rglob("*.tar") if "parts" not in p.parts)
     finally:
+        runner.convert_scene, runner._pack = orig
         shutil.rmtree(out, ignore_errors=True)
     return {"frames": s.frames, "clips": s.clips, "cpu": cpu, "wall": wall, "worker_cpu": acc["worker"][0],
             "worker_wall": acc["worker"][1], "pack_cpu": acc["pack"][0],
@@ -163,33 +164,63 @@ def child_floor(source: str, root: str, source_options: dict) -> dict:
 
 # ---------------------------------------------------------------------------------------------- parent
 
-def run_child(script: str, kind: str, source: str, root: str, source_options: dict, preload=()) -> dict:
+def run_child(script: str, kind: str, source: str, root: str, source_options: dict, preload=(), passes=2) -> dict:
     arg = json.dumps({"kind": kind, "source": source, "root": root, "options": source_options,
-                      "preload": list(preload)})
+                      "preload": list(preload), "passes": passes})
     out = subprocess.run([sys.executable, script, "--child", arg], check=True, stdout=subprocess.PIPE, text=True,
                          cwd=REPO)
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def child_pair(source: str, root: str, source_options: dict, preload=(), passes: int = 2) -> dict:
+    """``passes`` conversions and floors in one process, alternating (C F F C ...): load that drifts over seconds
+    hits both alike, which separate processes minutes apart cannot give on a busy machine."""
+    import cv2
+
+    from bench import floor
+    from gwdata.assembly import ClipOptions
+
+    cv2.setNumThreads(1)
+    opts = ClipOptions()
+    frames = floor_frames(source, root, source_options)
+    convs, floors = [], []
+    for k in range(passes):
+        for kind in (("convert", "floor") if k % 2 == 0 else ("floor", "convert")):
+            if kind == "convert":
+                convs.append(dict(child_convert(source, root, source_options, preload if k == 0 else ()),
+                                  first=k == 0))
+            else:
+                r = floor.time_floor(frames, passes=1, min_depth=opts.min_depth, max_depth=opts.max_depth)
+                floors.append(dict(r, out_hw=list(frames[0].plan.out_hw) if frames else None))
+    return {"convert": convs, "floor": floors, "maxrss_mb": peak_rss_mb()}
 
 
 def child_main(arg: str) -> None:
     a = json.loads(arg)
     if a["kind"] == "convert":
         r = child_convert(a["source"], a["root"], a["options"], a["preload"])
+    elif a["kind"] == "pair":
+        r = child_pair(a["source"], a["root"], a["options"], a["preload"], a.get("passes", 2))
     else:
         r = child_floor(a["source"], a["root"], a["options"])
     print(json.dumps(r))
 
 
-def rounds(script: str, cases: list, repeat: int) -> dict:
-    """``cases``: [(label, source, root, source_options, preload)]. Interleaved: every round runs each case's
-    convert then its floor. Returns {label: {"convert": [...], "floor": [...]}}."""
+def rounds(script: str, cases: list, repeat: int, passes: int = 2) -> dict:
+    """``cases``: [(label, source, root, source_options, preload)]. Every round is one fresh process per case
+    running ``passes`` alternating (convert, floor) pairs (child_pair); the pairs are the samples.
+    Returns {label: {"convert": [...], "floor": [...]}} (one entry per pair, in step)."""
     res = {c[0]: {"convert": [], "floor": []} for c in cases}
     for k in range(repeat):
         for label, source, root, opts, preload in cases:
-            res[label]["convert"].append(run_child(script, "convert", source, root, opts, preload))
-            res[label]["floor"].append(run_child(script, "floor", source, root, opts))
-            print(f"round {k + 1}/{repeat} {label}: convert {_ms(res[label]['convert'][-1], 'worker_cpu'):.1f} "
-                  f"ms/frame, floor {_ms(res[label]['floor'][-1], 'cpu_seconds'):.1f} ms/frame", file=sys.stderr)
+            r = run_child(script, "pair", source, root, opts, preload, passes)
+            for c in r["convert"]:
+                c["maxrss_mb"] = r["maxrss_mb"]
+            res[label]["convert"] += r["convert"]
+            res[label]["floor"] += r["floor"]
+            pairs = ", ".join(f"{_ms(c, 'worker_cpu'):.1f}/{_ms(f, 'cpu_seconds'):.1f}"
+                              for c, f in zip(r["convert"], r["floor"]))
+            print(f"round {k + 1}/{repeat} {label}: convert/floor ms per frame {pairs}", file=sys.stderr)
     return res
 
 
@@ -202,9 +233,11 @@ def _spread(xs) -> str:
 
 
 def report(res: dict, notes: dict, repeat: int) -> None:
+    n = len(next(iter(res.values()))["convert"]) if res else 0
     print(f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, commit {commit()}; "
-          f"{repeat} interleaved rounds (convert, floor) in fresh processes, OpenCV single-threaded; CPU time per "
-          "source frame, median (min–max) over the rounds.")
+          f"{repeat} fresh processes x alternating (convert, floor) pairs = {n} pairs, OpenCV single-threaded; "
+          "CPU time per source frame, median (min–max) over the pairs; start-up from each process's first "
+          "conversion.")
     print()
     print("| source | input → output | frames | floor CPU ms/frame | worker CPU ms/frame | worker / floor | "
           "whole run CPU ms/frame | start-up CPU s | packing CPU ms/frame | peak RSS MB |")
@@ -216,20 +249,21 @@ def report(res: dict, notes: dict, repeat: int) -> None:
             print(f"(warning: {label}: the converter processed {n} frames, the floor "
                   f"{flo[0]['frames']})", file=sys.stderr)
         ratio = [_ms(c, "worker_cpu") / _ms(f, "cpu_seconds") for c, f in zip(conv, flo)]
-        start = [c["startup_cpu"] + c["import_cpu"] for c in conv]
+        first = [c for c in conv if c.get("first", True)]  # each process's first conversion (cold start)
+        start = [c["startup_cpu"] + c["import_cpu"] for c in first]
         hw = flo[0].get("out_hw")
         io = notes.get(label, "") + (f" → {hw[1]}×{hw[0]}" if hw else "")
         print(f"| {label} | {io} | {n} | {_spread([_ms(f, 'cpu_seconds') for f in flo])} | "
               f"{_spread([_ms(c, 'worker_cpu') for c in conv])} | **{_spread(ratio)}** | "
-              f"{_spread([_ms(c, 'cpu') + 1000 * c['import_cpu'] / c['frames'] for c in conv])} | "
+              f"{_spread([_ms(c, 'cpu') + 1000 * c['import_cpu'] / c['frames'] for c in first])} | "
               f"{_spread(start)} | {_spread([_ms(c, 'pack_cpu') for c in conv])} | "
               f"{max(c['maxrss_mb'] for c in conv):.0f} |")
     print()
     for label, r in res.items():
         conv = r["convert"]
-        imp = [c["import_cpu"] for c in conv]
-        if max(imp) > 0:
-            print(f"- {label} start-up: module import {_spread(imp)} s CPU, then discovery and table load "
-                  f"{_spread([c['startup_cpu'] for c in conv])} s CPU.")
+        first = [c for c in conv if c.get("first", True)]
+        if any(c["import_cpu"] > 0 for c in first):
+            print(f"- {label} start-up: module import {_spread([c['import_cpu'] for c in first])} s CPU, then "
+                  f"discovery and table load {_spread([c['startup_cpu'] for c in first])} s CPU.")
         print(f"- {label}: {conv[0]['clips']} clips, {conv[0]['shard_bytes'] / 1e6:.1f} MB of shards; worker wall "
               f"{_spread([1000 * c['worker_wall'] / c['frames'] for c in conv])} ms/frame.")
