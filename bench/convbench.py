@@ -182,13 +182,17 @@ def child_pair(source: str, root: str, source_options: dict, preload=(), passes:
 
     cv2.setNumThreads(1)
     opts = ClipOptions()
+    t_imp = time.process_time()
+    for mod in preload:  # before floor_frames, whose source parser would import it untimed
+        __import__(mod)
+    import_cpu = time.process_time() - t_imp
     frames = floor_frames(source, root, source_options)
     convs, floors = [], []
     for k in range(passes):
         for kind in (("convert", "floor") if k % 2 == 0 else ("floor", "convert")):
             if kind == "convert":
-                convs.append(dict(child_convert(source, root, source_options, preload if k == 0 else ()),
-                                  first=k == 0))
+                c = child_convert(source, root, source_options)
+                convs.append(dict(c, first=k == 0, import_cpu=import_cpu if k == 0 else 0.0))
             else:
                 r = floor.time_floor(frames, passes=1, min_depth=opts.min_depth, max_depth=opts.max_depth)
                 floors.append(dict(r, out_hw=list(frames[0].plan.out_hw) if frames else None))
