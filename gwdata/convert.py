@@ -238,6 +238,20 @@ def convert_scene(job: dict) -> dict:
         raise
 
 
+def _remove_unreferenced_parts(work: Path):
+    """Delete part files no done record names (e.g. a gwdata.clip/1 folder's ``parts/<scene>.tar`` after its
+    scenes were reconverted), so a folder never keeps a second copy of its data."""
+    keep = set()
+    for rec_path in (work / "done").glob("*.json"):
+        rec = _load_json(rec_path) or {}
+        keep.update(Path(p.get("part", "")).name for p in rec.get("parts", []) if isinstance(p, dict))
+        if isinstance(rec.get("index"), dict):
+            keep.add(Path(rec["index"].get("part", "")).name)
+    for p in (work / "parts").iterdir():
+        if p.is_file() and (p.name.endswith(".tar") or p.name.endswith(f".{INDEX_NAME}")) and p.name not in keep:
+            p.unlink()
+
+
 def _remove_parts(work: Path, prefix: str, name: str):
     pattern = _part_pattern(prefix, name)
     for p in (work / "parts").iterdir():
@@ -399,6 +413,7 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
              "clip_options": clip_options, "header": header, "prefix": prefix, "limits": limits} for t in pending]
     _run_jobs(jobs, workers, progress, summary, done)
 
+    _remove_unreferenced_parts(work)
     # Publish every finished scene, in scene order, as the dataset.
     failed_scenes = [t.scene for t in tasks if done.get(t.scene) is None]
     summary.failed = len(failed_scenes)
@@ -425,6 +440,9 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
     _pack(out, work, tasks, done, header, part_spec, failed_scenes, prefix, limits, summary)
     _report_filter(out, src.wanted_tokens(), [done.get(t.scene) for t in tasks], summary,
                    complete=not (part_spec or limit_scenes))
+    # again at the end: a worker of a killed run that was still finishing a write (e.g. in fsync) when this run
+    # started was alive then, and its temp file is stale only now
+    _clean_temps(out, work)
     summary.seconds = time.monotonic() - t_start
     return summary
 

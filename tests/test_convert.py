@@ -141,10 +141,12 @@ def test_depth_matches_world_at_lidar_pixels(converted, world, camera):
 def test_rerun_reuses_everything_and_is_identical(raw, converted, tmp_path):
     out, _ = converted
     shard_times = {p.name: p.stat().st_mtime_ns for p in (out / "shards").iterdir()}
+    (out / ".gwdata" / "parts" / "scene-0.tar").write_bytes(b"a v1 part")  # no done record names it
     again = convert("toy", str(raw), out, OPTS, {"split": "train"}, workers=1, progress=False)
     assert again.converted == 0 and again.reused == 4
     # nothing changed, so nothing is re-packed: the shards are the very same files
     assert {p.name: p.stat().st_mtime_ns for p in (out / "shards").iterdir()} == shard_times
+    assert not (out / ".gwdata" / "parts" / "scene-0.tar").exists()
     fresh = tmp_path / "fresh"
     convert("toy", str(raw), fresh, OPTS, {"split": "train"}, workers=1, progress=False)
     _assert_same_output(out, fresh)
