@@ -23,7 +23,7 @@ DEFAULT_MAX_CLIPS = 1000
 DEFAULT_MAX_BYTES = 1 << 30
 
 
-def tar_header(name: str, size: int) -> bytes:
+def _tarfile_header(name: str, size: int) -> bytes:
     info = tarfile.TarInfo(name)
     info.size = size
     info.mtime = 0
@@ -32,6 +32,26 @@ def tar_header(name: str, size: int) -> bytes:
     info.uname = info.gname = ""
     info.type = tarfile.REGTYPE
     return info.tobuf(format=tarfile.GNU_FORMAT, encoding="utf-8", errors="strict")
+
+
+# Every member header differs from this one only in its name, size and checksum fields: patching them is ~20x
+# cheaper than building a TarInfo per member (7 members per frame on the conversion hot path), byte for byte the
+# same (tests/test_shards.py compares the two).
+_TEMPLATE = bytearray(_tarfile_header("x", 0))
+_MAX_OCTAL_SIZE = 8 ** 11 - 1  # 11 octal digits; larger members take tarfile's GNU base-256 size field
+
+
+def tar_header(name: str, size: int) -> bytes:
+    """A deterministic GNU tar header for a regular file (mtime 0, mode 0644, uid/gid 0, no owner names)."""
+    raw = name.encode("utf-8")
+    if len(raw) > 100 or size > _MAX_OCTAL_SIZE or not raw or 0 in raw:
+        return _tarfile_header(name, size)  # long names (GNU longname records) and huge sizes: tarfile's rules
+    buf = bytearray(_TEMPLATE)
+    buf[0:100] = raw.ljust(100, b"\0")
+    buf[124:136] = b"%011o\0" % size
+    buf[148:156] = b" " * 8
+    buf[148:156] = b"%06o\0 " % sum(buf)
+    return bytes(buf)
 
 
 def _pad(n: int) -> bytes:

@@ -134,3 +134,16 @@ def test_merge_refuses_to_write_into_an_input(tmp_path):
     write_toy_dataset(tmp_path / "p0", n_clips=2)
     with pytest.raises(GwdataError, match="one of the folders being merged"):
         mf.merge_manifests([tmp_path / "p0"], tmp_path / "p0")
+
+
+def test_fast_tar_header_is_tarfiles_header_byte_for_byte():
+    import random
+
+    from gwdata.shards import _tarfile_header, tar_header
+
+    rng = random.Random(0)
+    names = ["a", "x" * 100, "x" * 101, "é" * 50, "é" * 51, "scene-0001_CAM_FRONT.f12.jpg"]
+    names += ["".join(rng.choice("abcXYZ019_-.") for _ in range(rng.randint(1, 110))) for _ in range(300)]
+    for name in names:
+        for size in (0, 1, 511, 512, 123456789, rng.randint(0, 8 ** 11 - 1), 8 ** 11):
+            assert tar_header(name, size) == _tarfile_header(name, size), (name, size)
