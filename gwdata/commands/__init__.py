@@ -30,6 +30,7 @@ BUILTIN = {
     "synth": "synth:synth",
     "manifest": "manifest:manifest",
     "mix": "mix:mix",
+    "demo": "demo:demo",
     "validate": "validate:validate",
 }
 ENTRY_POINT_GROUP = "gwdata.commands"
