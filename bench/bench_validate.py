@@ -9,7 +9,7 @@ in this process (workers=1, so process CPU time is the whole cost), then validat
 - validation wall ms per clip;
 - the decode share: seconds spent reading and decoding members vs running the checks (the scanner's timers).
 
-Usage: python bench/bench_validate.py [--samples 24] [--width 518] [--out /tmp/bench_validate]
+Usage: python bench/bench_validate.py [--samples 24] [--width 518] [--out bench_out/validate]
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def main():
     ap.add_argument("--samples", type=int, default=24, help="nuScenes keyframes (one scene)")
     ap.add_argument("--pd-frames", type=int, default=60, help="ParallelDomain frames at 10 Hz")
     ap.add_argument("--width", type=int, default=518)
-    ap.add_argument("--out", default="/tmp/bench_validate")
+    ap.add_argument("--out", default="bench_out/validate")
     args = ap.parse_args()
 
     from gwdata.assembly import ClipOptions

@@ -9,7 +9,7 @@ Faults, each made at its origin on the synthetic world:
 - camera yaw error in a dense source's extrinsic (ParallelDomain T_ego_cam turned about the ego z axis).
 
 For every size it prints which checks failed and the headline figures, and at the end the smallest size caught
-per fault. Usage: python bench/bench_validate_faults.py [--out /tmp/bench_validate_faults] [--quick]
+per fault. Usage: python bench/bench_validate_faults.py [--out bench_out/validate_faults] [--quick]
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def _front(tables):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="/tmp/bench_validate_faults")
+    ap.add_argument("--out", default="bench_out/validate_faults")
     ap.add_argument("--quick", action="store_true", help="fewer sizes per fault")
     args = ap.parse_args()
 
