@@ -108,6 +108,12 @@ def rotation_z(yaw) -> np.ndarray:
 # Rigid transforms
 
 
+def rotation_angle(R) -> np.ndarray:
+    """Rotation angle(s) in radians, in [0, pi], of (..., 3, 3) rotation matrices."""
+    tr = np.trace(np.asarray(R, np.float64), axis1=-2, axis2=-1)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
 def make_se3(R, t) -> np.ndarray:
     """Rotation (..., 3, 3) and translation (..., 3) -> homogeneous T (..., 4, 4), float64."""
     R = np.asarray(R, dtype=np.float64)

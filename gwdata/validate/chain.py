@@ -21,11 +21,6 @@ from .findings import FAIL, PASS, WARN, status_of
 TRAJECTORY_STEP_S = 0.5
 
 
-def _angle(R) -> np.ndarray:
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1) / 2, -1, 1))
-
-
 def check_clip(clip: dict, th, checks: dict):
     meta = clip["meta"]
     key = meta["key"]
@@ -41,7 +36,7 @@ def check_clip(clip: dict, th, checks: dict):
         i = np.array(pairs)
         want = geometry.invert_se3(Tec[i]) @ geometry.invert_se3(Tc[i]) @ Tc[i - 1] @ Tec[i - 1]
         dt = float(np.abs(want[:, :3, 3] - rel[i, :3, 3]).max())
-        dr = float(_angle(np.swapaxes(want[:, :3, :3], 1, 2) @ rel[i, :3, :3]).max())
+        dr = float(geometry.rotation_angle(np.swapaxes(want[:, :3, :3], 1, 2) @ rel[i, :3, :3]).max())
         st = status_of(dt, th.chain_translation_m, "max", th.near_threshold)
         if dr > th.chain_rotation_rad:
             st = FAIL

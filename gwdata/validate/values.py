@@ -39,12 +39,6 @@ def check_depth(item: str, depth, th, checks: dict, hist=None):
                                                       f"min >= {th.depth_min_m} m)")
 
 
-def _angle(R) -> np.ndarray:
-    """Rotation angle(s) of (..., 3, 3) matrices, radians."""
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1) / 2, -1, 1))
-
-
 def check_clip(clip: dict, th, checks: dict):
     meta = clip["meta"]
     key = meta["key"]
@@ -83,7 +77,7 @@ def check_clip(clip: dict, th, checks: dict):
     if ok.any():
         T, _ = geometry.pose_encoding_to_extrinsic(enc[ok], (H, W))
         dt = float(np.abs(T[:, :3, 3] - rel[ok, :3, 3]).max())
-        dr = float(_angle(np.swapaxes(T[:, :3, :3], 1, 2) @ rel[ok, :3, :3]).max())
+        dr = float(geometry.rotation_angle(np.swapaxes(T[:, :3, :3], 1, 2) @ rel[ok, :3, :3]).max())
         st = status_of(dt, th.pose_enc_translation_m, "max", th.near_threshold)
         if dr > th.pose_enc_rotation_rad:
             st = FAIL
@@ -114,7 +108,7 @@ def check_clip(clip: dict, th, checks: dict):
         Rrel = np.swapaxes(Tc[idx[:-1], :3, :3], 1, 2) @ Tc[idx[1:], :3, :3]
         # tilt change: rotation between adjacent frames once its yaw part is removed
         dyaw = np.diff(yaw)
-        tilt = _angle(np.swapaxes(geometry.rotation_z(dyaw), 1, 2) @ Rrel)
+        tilt = geometry.rotation_angle(np.swapaxes(geometry.rotation_z(dyaw), 1, 2) @ Rrel)
         cand = [("speed", v.max(), th.speed_max), ("yaw rate", yr.max(), th.yaw_rate_max),
                 ("tilt change", tilt.max(), th.tilt_step_max_rad)]
         if idx.size >= 3:
