@@ -9,6 +9,18 @@ import pytest
 from gwdata.synth import World
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op torch thread for a test module: on 2 shared cores a second thread only adds contention for
+    the tiny model's tensors (use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def world():
     """The default ground-truth world (seed 0, 40 s drive) shared by the converter tests."""

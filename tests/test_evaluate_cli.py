@@ -12,15 +12,7 @@ from gwdata.commands import cli
 STAGE = "3"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # two cores shared by many test processes: one intra-op thread is faster here
-    import torch
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -21,13 +21,7 @@ from gwmodel.train.trainer import TrainSpec, train
 BASE = ["--config", "tiny", "--workers", "0", "--no-progress"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # two cores shared by many processes: one intra-op thread is faster and keeps runs reproducible
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _run_cli(*args):
