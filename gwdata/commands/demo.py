@@ -29,13 +29,14 @@ SOURCES = ("openscene", "nuscenes", "paralleldomain", "realdrivesim")
 @dataclass(frozen=True)
 class Profile:
     """How big the demo is. ``size`` is the converted clip size; real data is converted at 518 wide. Stages 1
-    and 2 train at ``lr`` with a short warmup, so that a few dozen steps show the errors falling; stage 3 keeps
-    the preset's lower fine-tuning rate."""
+    and 2 train at ``lr`` with a short warmup, so that a few dozen steps show the errors falling; stage 3
+    fine-tunes at ``lr_stage3``, lower as in the paper (higher rates undo the stage-2 planner in a few steps)."""
     size: str
     scenes: int
     synth_scale: float
     steps: dict = field(default_factory=dict)
     lr: float = 2e-3
+    lr_stage3: float = 1e-4
     warmup_steps: int = 2
 
 
@@ -98,7 +99,8 @@ def plan_steps(out: Path, profile: Profile, workers: int) -> list:
                       stage_runs["2-plan"]))
     steps.append(Step("train-3", [*train, "--stage", "3", "--data", data / "openscene", "--cameras", "CAM_F0",
                                   "--init", stage_runs["2-world"], "--init", stage_runs["2-plan"],
-                                  "--out", stage_runs["3"], "--steps", profile.steps["3"]],
+                                  "--out", stage_runs["3"], "--steps", profile.steps["3"], "--lr", profile.lr_stage3,
+                                  "--set", f"optim.warmup_steps={profile.warmup_steps}"],
                       "stage 3: GeoWorldAD, joining the world model and the planner", stage_runs["3"]))
     steps.append(Step("evaluate", ["evaluate", "--checkpoint", stage_runs["3"], "--data", mix,
                                    "--out", out / "eval"], "evaluate depth, pose and planning beside baselines"))
