@@ -37,6 +37,15 @@ WORLD_STAGES = ("2-world", "3")
 PLAN_STAGES = ("2-plan", "3")
 
 
+def _by_method(flat: dict) -> dict:
+    """{"method|variant": v} -> {method: {variant: v}} (the pools key their entries by method and variant)."""
+    out = {}
+    for k, v in flat.items():
+        method, variant = k.split("|")
+        out.setdefault(method, {})[variant] = v
+    return out
+
+
 @dataclass
 class Source:
     """One evaluated source: its name, dataset folder and the clip indices chosen."""
@@ -103,19 +112,11 @@ class Pools:
     def result(self, key) -> dict:
         out = {}
         if key in self.depth:
-            vd = {}
-            for k, v in self.depth[key].result().items():
-                method, mode = k.split("|")
-                vd.setdefault(method, {})[mode] = v
-            out["video_depth"] = vd
+            out["video_depth"] = _by_method(self.depth[key].result())
         if key in self.pose:
             out["pose"] = self.pose[key].result()
         if key in self.future:
-            fd = {}
-            for k, v in self.future[key].result().items():
-                method, horizon = k.split("|")
-                fd.setdefault(method, {})[horizon] = v
-            out["future_depth"] = fd
+            out["future_depth"] = _by_method(self.future[key].result())
         if key in self.plan:
             out["planning"] = self.plan[key].result()
         return out
