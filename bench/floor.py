@@ -18,8 +18,10 @@ none, and a converter that swaps pays for it in its ratio. Not in the floor: cli
 trajectories, agents), metadata, writing part files and shards, packing, the manifest, and start-up (module
 imports, table loading), which the bench scripts report separately.
 
-Everything is timed in CPU seconds of one process with OpenCV single-threaded (``cv2.setNumThreads(1)``): a
-real conversion runs one worker per core, so CPU time per frame is what bounds its throughput.
+Everything is timed in CPU seconds of one process with OpenCV and BLAS single-threaded (``cv2.setNumThreads(1)``,
+``threadpool_limits(1)``, as the converters run): a real conversion runs one worker per core, so CPU time per
+frame is what bounds its throughput. (With numpy's default OpenBLAS threads, spinning after each product, the
+floor and the converters both read about twice their single-threaded CPU time.)
 """
 
 from __future__ import annotations
@@ -140,12 +142,15 @@ def floor_frame(f: FloorFrame, min_depth: float = 1.0, max_depth: float = 150.0)
 
 def time_floor(frames, passes: int = 1, min_depth: float = 1.0, max_depth: float = 150.0) -> dict:
     """Run the floor over ``frames`` ``passes`` times; the fastest pass's CPU and wall seconds."""
+    from threadpoolctl import threadpool_limits
+
     best = None
     for _ in range(max(1, passes)):
-        c, t = time.process_time(), time.perf_counter()
-        for f in frames:
-            floor_frame(f, min_depth, max_depth)
-        run = (time.process_time() - c, time.perf_counter() - t)
+        with threadpool_limits(limits=1, user_api="blas"):
+            c, t = time.process_time(), time.perf_counter()
+            for f in frames:
+                floor_frame(f, min_depth, max_depth)
+            run = (time.process_time() - c, time.perf_counter() - t)
         best = run if best is None or run[0] < best[0] else best
     return {"cpu_seconds": best[0], "seconds": best[1], "frames": len(frames)}
 

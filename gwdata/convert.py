@@ -47,6 +47,7 @@ from .paths import inside
 from .segment import MAX_SEGMENT_FRAMES, SegmentBuilder
 from .shards import ShardSetWriter, file_sha256
 from .sources import get_source
+from .threads import one_blas_thread
 
 WORK = ".gwdata"
 LAYOUT = f"{clipfmt.SCHEMA_VERSION}; segments of at most {MAX_SEGMENT_FRAMES} frames; one scene per shard"
@@ -518,17 +519,18 @@ def _run_jobs(jobs, workers, progress, summary, done):
 
     pool = None
     try:
-        if workers == 1 or len(jobs) <= 1:
-            for job in jobs:
-                account(convert_scene(job))
-        else:
-            ctx = mp.get_context("fork")
-            pool = ctx.Pool(min(workers, len(jobs)), initializer=_worker_init)
-            for rec in pool.imap_unordered(convert_scene, jobs, chunksize=1):
-                account(rec)
-            pool.close()
-            pool.join()
-            pool = None
+        with one_blas_thread():
+            if workers == 1 or len(jobs) <= 1:
+                for job in jobs:
+                    account(convert_scene(job))
+            else:  # forked inside the limit: the workers inherit it
+                ctx = mp.get_context("fork")
+                pool = ctx.Pool(min(workers, len(jobs)), initializer=_worker_init)
+                for rec in pool.imap_unordered(convert_scene, jobs, chunksize=1):
+                    account(rec)
+                pool.close()
+                pool.join()
+                pool = None
     finally:
         if pool is not None:  # Ctrl-C or an error in the parent: stop the workers now, leave none behind
             pool.terminate()

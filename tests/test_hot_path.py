@@ -1,4 +1,5 @@
-"""The conversion hot path: reduced JPEG decoding, BGR end to end, fused projection, raw dense-depth masking.
+"""The conversion hot path: reduced JPEG decoding, BGR end to end, fused projection, raw dense-depth masking,
+one BLAS thread.
 
 Each fast path is checked against the plain computation it replaces (full decode + area resize, RGB round
 trip, transform then project, mask then resample), so a speed-up cannot silently change the output.
@@ -7,6 +8,7 @@ trip, transform then project, mask then resample), so a speed-up cannot silently
 import cv2
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_info
 
 from gwdata import clip as clipfmt
 from gwdata import geometry, imaging
@@ -214,3 +216,17 @@ def test_reduced_undistortion_blends_no_border_where_the_valid_mask_says_valid(t
                                          imaging.Undistorter.oversample_for(applied), reduce=applied)
     assert applied > 1 and 0.5 < mask.mean() < 1.0
     assert out[mask].min() >= 250 and (out[~mask].min(axis=-1) < 250).mean() > 0.99
+
+
+def test_conversion_runs_blas_single_threaded(monkeypatch, tmp_path):
+    from gwdata import convert as runner
+    from gwdata.threads import one_blas_thread
+
+    seen = []
+    monkeypatch.setattr(runner, "convert_scene", lambda job: seen.append(
+        [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]) or {"status": "skipped",
+                                                                                       "scene": "x", "clips": 0})
+    runner._run_jobs([{"scene": "x"}], 1, False, runner.Summary(), {})
+    assert seen and all(n == [1] * len(n) for n in seen)
+    with one_blas_thread():
+        assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")

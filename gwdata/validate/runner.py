@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import GwdataError
 from ..manifest import MANIFEST_NAME, load_index, load_manifest
+from ..threads import one_blas_thread
 from . import alignment, integrity
 from .catalog import new_checks
 from .findings import FAIL, PASS, WARN, Check
@@ -210,7 +211,7 @@ def validate_source(src: Source, clips=None, seed: int = 0, workers: int = 1, pr
     last = {f"{scene[i]}/{camera[i]}": int(i) for i in indices}
     src.result = result
     with tqdm(total=int(indices.size), unit="clip", desc=f"{src.name}: checking", disable=not progress,
-              dynamic_ncols=True, leave=False) as bar:
+              dynamic_ncols=True, leave=False) as bar, one_blas_thread():
         for job, part in zip(jobs, _pool_map(jobs, workers)):  # imap keeps the job order
             result.merge(part)
             bar.update(len(job["indices"]))
