@@ -2,9 +2,10 @@
 
 Each round runs, in fresh Python processes started from the small parent (so that peak RSS is one worker's and
 no state carries over), first the real runner (``gwdata.convert.convert``, one worker) and then the floor
-(bench/floor.py) on exactly the source frames that conversion processes. Rounds are interleaved (convert,
-floor, convert, floor, ...) so a busy shared machine slows both alike; the figure is the per-round ratio of
-CPU time per frame, reported as the median with its range over the rounds.
+(bench/floor.py) on exactly the source frames that conversion processes. Each process first runs one untimed
+warm-up conversion and floor (the cold conversion gives the start-up figures), then alternating pairs
+(convert, floor, floor, convert, ...) so a busy shared machine slows both alike; the figure is the per-pair
+ratio of CPU time per frame, reported as the median with its range over the pairs.
 """
 
 from __future__ import annotations
@@ -187,16 +188,20 @@ def child_pair(source: str, root: str, source_options: dict, preload=(), passes:
         __import__(mod)
     import_cpu = time.process_time() - t_imp
     frames = floor_frames(source, root, source_options)
+    # one untimed conversion and floor first: the cold one gives start-up and the whole-run figure, and the pairs
+    # then compare steady states (the first run in a process pays ~2 ms/frame of page faults and first calls,
+    # which a long conversion pays once, and which would otherwise fall on whichever side runs first)
+    first = dict(child_convert(source, root, source_options), first=True, import_cpu=import_cpu)
+    floor.time_floor(frames, passes=1, min_depth=opts.min_depth, max_depth=opts.max_depth)
     convs, floors = [], []
     for k in range(passes):
         for kind in (("convert", "floor") if k % 2 == 0 else ("floor", "convert")):
             if kind == "convert":
-                c = child_convert(source, root, source_options)
-                convs.append(dict(c, first=k == 0, import_cpu=import_cpu if k == 0 else 0.0))
+                convs.append(dict(child_convert(source, root, source_options), first=False, import_cpu=0.0))
             else:
                 r = floor.time_floor(frames, passes=1, min_depth=opts.min_depth, max_depth=opts.max_depth)
                 floors.append(dict(r, out_hw=list(frames[0].plan.out_hw) if frames else None))
-    return {"convert": convs, "floor": floors, "maxrss_mb": peak_rss_mb()}
+    return {"first": first, "convert": convs, "floor": floors, "maxrss_mb": peak_rss_mb()}
 
 
 def child_main(arg: str) -> None:
@@ -213,13 +218,15 @@ def child_main(arg: str) -> None:
 def rounds(script: str, cases: list, repeat: int, passes: int = 2) -> dict:
     """``cases``: [(label, source, root, source_options, preload)]. Every round is one fresh process per case
     running ``passes`` alternating (convert, floor) pairs (child_pair); the pairs are the samples.
-    Returns {label: {"convert": [...], "floor": [...]}} (one entry per pair, in step)."""
-    res = {c[0]: {"convert": [], "floor": []} for c in cases}
+    Returns {label: {"convert": [...], "floor": [...], "first": [...]}} (one entry per pair, in step; "first":
+    each process's untimed cold-start conversion)."""
+    res = {c[0]: {"convert": [], "floor": [], "first": []} for c in cases}
     for k in range(repeat):
         for label, source, root, opts, preload in cases:
             r = run_child(script, "pair", source, root, opts, preload, passes)
-            for c in r["convert"]:
+            for c in r["convert"] + [r["first"]]:
                 c["maxrss_mb"] = r["maxrss_mb"]
+            res[label]["first"].append(r["first"])
             res[label]["convert"] += r["convert"]
             res[label]["floor"] += r["floor"]
             pairs = ", ".join(f"{_ms(c, 'worker_cpu'):.1f}/{_ms(f, 'cpu_seconds'):.1f}"
@@ -239,9 +246,9 @@ def _spread(xs) -> str:
 def report(res: dict, notes: dict, repeat: int) -> None:
     n = len(next(iter(res.values()))["convert"]) if res else 0
     print(f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, commit {commit()}; "
-          f"{repeat} fresh processes x alternating (convert, floor) pairs = {n} pairs, OpenCV single-threaded; "
-          "CPU time per source frame, median (min–max) over the pairs; start-up from each process's first "
-          "conversion.")
+          f"{repeat} fresh processes x alternating (convert, floor) pairs = {n} pairs after one untimed warm-up "
+          "conversion and floor each, OpenCV and BLAS single-threaded; CPU time per source frame, median "
+          "(min–max) over the pairs; start-up and the whole run from each process's cold first conversion.")
     print()
     print("| source | input → output | frames | floor CPU ms/frame | worker CPU ms/frame | worker / floor | "
           "whole run CPU ms/frame | start-up CPU s | packing CPU ms/frame | peak RSS MB |")
@@ -253,7 +260,7 @@ def report(res: dict, notes: dict, repeat: int) -> None:
             print(f"(warning: {label}: the converter processed {n} frames, the floor "
                   f"{flo[0]['frames']})", file=sys.stderr)
         ratio = [_ms(c, "worker_cpu") / _ms(f, "cpu_seconds") for c, f in zip(conv, flo)]
-        first = [c for c in conv if c.get("first", True)]  # each process's first conversion (cold start)
+        first = r["first"]  # each process's first conversion (cold start)
         start = [c["startup_cpu"] + c["import_cpu"] for c in first]
         hw = flo[0].get("out_hw")
         io = notes.get(label, "") + (f" → {hw[1]}×{hw[0]}" if hw else "")
@@ -264,8 +271,7 @@ def report(res: dict, notes: dict, repeat: int) -> None:
               f"{max(c['maxrss_mb'] for c in conv):.0f} |")
     print()
     for label, r in res.items():
-        conv = r["convert"]
-        first = [c for c in conv if c.get("first", True)]
+        conv, first = r["convert"], r["first"]
         if any(c["import_cpu"] > 0 for c in first):
             print(f"- {label} start-up: module import {_spread([c['import_cpu'] for c in first])} s CPU, then "
                   f"discovery and table load {_spread([c['startup_cpu'] for c in first])} s CPU.")
