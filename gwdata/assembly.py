@@ -356,22 +356,15 @@ class StreamAssembler:
                 T_cam_sensor = geometry.invert_se3(f.T_ego_cam) @ ref.T_ego_sensor
             clouds.append((pts, T_cam_sensor))
 
-        def in_camera():
-            return np.concatenate([geometry.transform_points(T, p) for p, T in clouds]) if clouds else np.zeros((0, 3))
-
-        def stats():  # called for most LiDAR frames (sparse depth): transform only the strided subset it uses
-            if len(clouds) != 1:
-                return depth_quality.point_stats(in_camera(), plan.K_out, plan.out_hw, o.min_depth, o.max_depth)
-            pts, T = clouds[0]
-            step = max(1, int(np.ceil(len(pts) / depth_quality.MAX_SAMPLES)))  # point_stats' own stride
-            return depth_quality.point_stats(geometry.transform_points(T, pts[::step]), plan.K_out, plan.out_hw,
-                                             o.min_depth, o.max_depth)
-
-        self._depth_stats = stats
         if len(clouds) == 1:  # the common case: transform and projection in one pass
-            return geometry.project_to_depth(clouds[0][0], plan.K_out, plan.out_hw, o.min_depth, o.max_depth,
-                                             T_cam_points=clouds[0][1])
-        return geometry.project_to_depth(in_camera(), plan.K_out, plan.out_hw, o.min_depth, o.max_depth)
+            depth, seen = geometry.project_to_depth_counted(clouds[0][0], plan.K_out, plan.out_hw, o.min_depth,
+                                                            o.max_depth, T_cam_points=clouds[0][1])
+        else:
+            pts = np.concatenate([geometry.transform_points(T, p) for p, T in clouds])
+            depth, seen = geometry.project_to_depth_counted(pts, plan.K_out, plan.out_hw, o.min_depth, o.max_depth)
+        # the depth check's counts come from the projection itself: no second pass over the points
+        self._depth_stats = lambda: depth_quality.SampleStats(seen.in_view, seen.kept, seen.median_in_view)
+        return depth
 
     # ---------------------------------------------------------------- per-clip geometry
 

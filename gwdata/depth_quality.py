@@ -8,7 +8,8 @@ flagged fails its scene with the likely cause ("depth looks like millimetres: me
 
 Rule: a frame is flagged when its stored depth has no valid pixel, or when fewer than ``MIN_KEPT_SHARE`` of the
 source's depth samples that fall in the image survive the range cut. Samples: the dense map's finite positive
-pixels; LiDAR points in front of the camera that project inside the output image. The share is computed only
+pixels (a strided subset); LiDAR points in front of the camera that project inside the output image (all of them,
+counted by the projection itself, ``geometry.project_to_depth_counted``). The share is computed only
 when the stored map is sparse (below ``SUSPICIOUS_SHARE`` of its pixels valid: always for LiDAR): a denser map
 keeps more than that share of its samples, so the shortcut cannot change the outcome. Knows no dataset.
 """
@@ -16,20 +17,20 @@ keeps more than that share of its samples, so the shortcut cannot change the out
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
 MIN_KEPT_SHARE = 0.02    # fewer kept samples than this share of those in view: the depth is (nearly) empty
 SUSPICIOUS_SHARE = 0.05  # stored maps with more valid pixels than this share are never flagged
-MAX_SAMPLES = 4096       # samples used for the share and the median (a strided subset: ~1/10 of a projection)
+MAX_SAMPLES = 4096       # dense-map samples used for the share and the median (a strided subset)
 
 
 @dataclass
 class SampleStats:
     in_view: int         # source samples in view (of the strided subset)
     kept: int            # of those, inside the range cut
-    median_m: float      # median depth of the samples in view (NaN when none)
+    median_of: Callable[[], float]  # -> median depth of the samples in view (NaN when none); only for a flagged frame
 
 
 def dense_stats(raw, min_depth: float, max_depth: float) -> SampleStats:
@@ -39,20 +40,7 @@ def dense_stats(raw, min_depth: float, max_depth: float) -> SampleStats:
     v = d[::step, ::step].reshape(-1)
     v = v[np.isfinite(v) & (v > 0)]
     kept = int(np.count_nonzero(v <= max_depth))
-    return SampleStats(int(v.size), kept, float(np.median(v)) if v.size else float("nan"))
-
-
-def point_stats(points_cam, K, out_hw, min_depth: float, max_depth: float) -> SampleStats:
-    """Stats of points (N, 3) in camera coordinates (OpenCV axes) against the output image of intrinsics K."""
-    p = np.asarray(points_cam, np.float64).reshape(-1, 3)
-    p = p[::max(1, int(np.ceil(len(p) / MAX_SAMPLES)))]
-    p = p[np.isfinite(p).all(axis=1) & (p[:, 2] > 1e-6)]
-    H, W = int(out_hw[0]), int(out_hw[1])
-    uvw = p @ np.asarray(K, np.float64).T
-    u, v = uvw[:, 0] / p[:, 2], uvw[:, 1] / p[:, 2]
-    z = p[(u > -0.5) & (u < W - 0.5) & (v > -0.5) & (v < H - 0.5), 2]
-    kept = int(np.count_nonzero((z >= min_depth) & (z <= max_depth)))
-    return SampleStats(int(z.size), kept, float(np.median(z)) if z.size else float("nan"))
+    return SampleStats(int(v.size), kept, lambda: float(np.median(v)) if v.size else float("nan"))
 
 
 class DepthTally:
@@ -72,7 +60,7 @@ class DepthTally:
         frame's depth source file.
         """
         self.checked += 1
-        n = int(np.count_nonzero(depth))
+        n = int(np.count_nonzero(depth > 0))  # a bool count: ~20x faster than counting a float map's non-zeros
         if n >= SUSPICIOUS_SHARE * depth.size:
             return None
         s = stats_fn()
@@ -83,9 +71,10 @@ class DepthTally:
         cut = f"[{self.min_depth:g}, {self.max_depth:g}] m"
         if s.in_view == 0:
             return f"depth empty: no depth sample of the source falls in the image (range cut {cut})"
-        self.medians.append(s.median_m)
+        med = s.median_of()
+        self.medians.append(med)
         return (f"depth empty after the range cut {cut}: {s.kept} of {s.in_view} samples in view kept, "
-                f"median {s.median_m:.4g} m")
+                f"median {med:.4g} m")
 
     def scene_problem(self) -> Optional[str]:
         """The scene-level error when every checked frame was flagged, else None."""

@@ -186,6 +186,25 @@ def relative_poses(T_world_cam) -> np.ndarray:
 # Projection and point maps
 
 
+class ProjectionCounts:
+    """What one projection saw, for depth-quality checks that must not project again.
+
+    ``in_view``: points in front of the camera (z > 0) whose projection falls inside the image; ``kept``: of
+    those, the ones inside the depth range (the ones the map is made of, before the z-buffer).
+    """
+
+    __slots__ = ("in_view", "kept", "_z", "_inside")
+
+    def __init__(self, in_view: int, kept: int, z=None, inside=None):
+        self.in_view, self.kept, self._z, self._inside = int(in_view), int(kept), z, inside
+
+    def median_in_view(self) -> float:
+        """Median camera z of the in-view points (NaN when none); computed on demand."""
+        if self.in_view == 0:
+            return float("nan")
+        return float(np.median(self._z[self._inside]))
+
+
 def project_to_depth(points, K, image_hw, min_depth: float = 1.0, max_depth: float = 150.0,
                      T_cam_points=None) -> np.ndarray:
     """Z-buffered sparse depth map from points (OpenCV camera axes), in one vectorised pass.
@@ -201,6 +220,12 @@ def project_to_depth(points, K, image_hw, min_depth: float = 1.0, max_depth: flo
         is nearest to its projection; where several land on one pixel the nearest (smallest z) wins. Points
         with a non-finite coordinate are dropped.
     """
+    return project_to_depth_counted(points, K, image_hw, min_depth, max_depth, T_cam_points)[0]
+
+
+def project_to_depth_counted(points, K, image_hw, min_depth: float = 1.0, max_depth: float = 150.0,
+                             T_cam_points=None):
+    """:func:`project_to_depth` and its :class:`ProjectionCounts`, from the same pass: (depth (H, W), counts)."""
     H, W = int(image_hw[0]), int(image_hw[1])
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     depth = np.zeros((H, W), dtype=np.float32)
@@ -210,23 +235,26 @@ def project_to_depth(points, K, image_hw, min_depth: float = 1.0, max_depth: flo
         uv = M[:, :3] @ p.T  # (2, N): row-wise layout keeps the masks and divisions contiguous
         uv += M[:, 3:]
         z = P[2, :3] @ p.T + P[2, 3]  # camera z
-    keep = np.flatnonzero((z >= min_depth) & (z <= max_depth))  # NaN fails both comparisons
-    if keep.size == 0:
-        return depth
-    z = z[keep]
-    u = np.rint(uv[0, keep] / z)
-    v = np.rint(uv[1, keep] / z)
+    front = np.flatnonzero(z > 0)  # NaN fails
+    if front.size == 0:
+        return depth, ProjectionCounts(0, 0)
+    z = z[front]
+    with np.errstate(invalid="ignore"):  # z = +inf gives NaN pixel coordinates, which fail the image test
+        u = np.rint(uv[0, front] / z)
+        v = np.rint(uv[1, front] / z)
     inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)  # on floats, before the cast: drops NaN/inf x, y
-    if not np.any(inside):
-        return depth
-    pix = (v[inside] * W + u[inside]).astype(np.int64)
-    zi = z[inside]
+    keep = inside & (z >= min_depth) & (z <= max_depth)
+    counts = ProjectionCounts(np.count_nonzero(inside), np.count_nonzero(keep), z, inside)
+    if counts.kept == 0:
+        return depth, counts
+    pix = (v[keep] * W + u[keep]).astype(np.int64)
+    zi = z[keep]
     order = np.lexsort((zi, pix))  # by pixel, then by depth: the first of each pixel run is the nearest
     pix, zi = pix[order], zi[order]
     first = np.ones(pix.shape[0], dtype=bool)
     first[1:] = pix[1:] != pix[:-1]
     depth.reshape(-1)[pix[first]] = zi[first]
-    return depth
+    return depth, counts
 
 
 def unproject_depth(depth, K) -> np.ndarray:

@@ -1,5 +1,5 @@
 """The conversion hot path: reduced JPEG decoding, BGR end to end, fused projection, raw dense-depth masking,
-one BLAS thread.
+the projection's own depth-check counts, one BLAS thread.
 
 Each fast path is checked against the plain computation it replaces (full decode + area resize, RGB round
 trip, transform then project, mask then resample), so a speed-up cannot silently change the output.
@@ -216,6 +216,25 @@ def test_reduced_undistortion_blends_no_border_where_the_valid_mask_says_valid(t
                                          imaging.Undistorter.oversample_for(applied), reduce=applied)
     assert applied > 1 and 0.5 < mask.mean() < 1.0
     assert out[mask].min() >= 250 and (out[~mask].min(axis=-1) < 250).mean() > 0.99
+
+
+def test_projection_counts_what_the_depth_check_needs():
+    rng = np.random.default_rng(4)
+    pts = rng.uniform([-30, -10, -20], [30, 10, 200], (30000, 3))
+    pts[:3] = [[np.nan, 0, 5], [0, 0, np.inf], [0, 0, 0]]
+    K, hw = np.array([[200.0, 0, 111.5], [0, 200.0, 62.5], [0, 0, 1]]), (126, 224)
+    depth, seen = geometry.project_to_depth_counted(pts, K, hw, 2.0, 120.0)
+    np.testing.assert_array_equal(depth, geometry.project_to_depth(pts, K, hw, 2.0, 120.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = pts[:, 2]
+        u, v = np.rint(pts[:, 0] * 200 / z + 111.5), np.rint(pts[:, 1] * 200 / z + 62.5)
+        in_view = np.isfinite(pts).all(axis=1) & (z > 0) & (u >= 0) & (u < 224) & (v >= 0) & (v < 126)
+    kept = in_view & (z >= 2.0) & (z <= 120.0)
+    assert seen.in_view == np.count_nonzero(in_view) > 1000
+    assert seen.kept == np.count_nonzero(kept) < seen.in_view
+    assert seen.median_in_view() == pytest.approx(float(np.median(z[in_view])))
+    empty = geometry.project_to_depth_counted(pts[pts[:, 2] < 0], K, hw)[1]
+    assert (empty.in_view, empty.kept) == (0, 0) and np.isnan(empty.median_in_view())
 
 
 def test_conversion_runs_blas_single_threaded(monkeypatch, tmp_path):
