@@ -74,10 +74,13 @@ def encode_depth_png(depth) -> bytes:
     d = np.asarray(depth)
     if d.dtype != np.float32:  # float32 stays float32: scaling by 256 and rounding are exact in it
         d = d.astype(np.float64)
-    above = d > MAX_STORED_DEPTH + 1e-9  # NaN compares False; +inf lands here and is stored as 0
-    if above.any() and np.isfinite(d[above]).any():
-        raise ValueError(f"depth above {MAX_STORED_DEPTH:.3f} m cannot be stored; cap it first")
-    q = np.where((d > 0) & ~above, d, 0) * DEPTH_SCALE
+    if d.size and 0 <= d.min() and d.max() <= MAX_STORED_DEPTH:  # the converters' maps: no NaN (it fails both)
+        q = d * DEPTH_SCALE
+    else:
+        above = d > MAX_STORED_DEPTH + 1e-9  # NaN compares False; +inf lands here and is stored as 0
+        if above.any() and np.isfinite(d[above]).any():
+            raise ValueError(f"depth above {MAX_STORED_DEPTH:.3f} m cannot be stored; cap it first")
+        q = np.where((d > 0) & ~above, d, 0) * DEPTH_SCALE
     q = np.rint(q, out=q).astype(np.uint16)
     ok, buf = cv2.imencode(".png", q, [cv2.IMWRITE_PNG_COMPRESSION, 3])
     if not ok:

@@ -1,5 +1,5 @@
 """The conversion hot path: reduced JPEG decoding, BGR end to end, fused projection, raw dense-depth masking,
-the projection's own depth-check counts, one BLAS thread.
+the projection's own depth-check counts, the in-range PNG path, one BLAS thread.
 
 Each fast path is checked against the plain computation it replaces (full decode + area resize, RGB round
 trip, transform then project, mask then resample), so a speed-up cannot silently change the output.
@@ -235,6 +235,16 @@ def test_projection_counts_what_the_depth_check_needs():
     assert seen.median_in_view() == pytest.approx(float(np.median(z[in_view])))
     empty = geometry.project_to_depth_counted(pts[pts[:, 2] < 0], K, hw)[1]
     assert (empty.in_view, empty.kept) == (0, 0) and np.isnan(empty.median_in_view())
+
+
+def test_in_range_depth_png_takes_the_plain_quantisation():
+    rng = np.random.default_rng(8)
+    d = rng.uniform(1, 150, (60, 80)).astype(np.float32)
+    d[rng.random(d.shape) < 0.5] = 0
+    d[0, 0] = clipfmt.MAX_STORED_DEPTH  # the top of the range is in range
+    q = np.rint(d.astype(np.float64) * clipfmt.DEPTH_SCALE).astype(np.uint16)
+    assert np.array_equal(clipfmt.decode_depth_png(clipfmt.encode_depth_png(d)) * clipfmt.DEPTH_SCALE, q)
+    assert clipfmt.encode_depth_png(d) == clipfmt.encode_depth_png(d.astype(np.float64))
 
 
 def test_conversion_runs_blas_single_threaded(monkeypatch, tmp_path):
