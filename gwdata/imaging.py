@@ -5,6 +5,7 @@ Knows no dataset. Pixel centres are integer coordinates; intrinsics follow geome
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -182,48 +183,90 @@ def resample_image(image, plan: OutputPlan, reduce: int = 1) -> np.ndarray:
     return cv2.resize(crop, (W, H), interpolation=interp)
 
 
+@functools.lru_cache(maxsize=32)
+def _depth_grid(shape: tuple, crop: tuple, out_hw: tuple) -> dict:
+    """Index tables of :func:`resample_depth` for one (native shape, plan): a stream reuses them every frame.
+
+    Output pixel centres map to native (k + 0.5) * (w_crop / W) - 0.5 + x0 (clamped to the image); (iv, iu) is
+    the top-left of each one's 2x2 neighbours, (nv, nu) its nearest native pixel (one of the four). With a
+    ``window`` (the native rows and columns the output touches, when a downscale needs at most
+    ``WINDOW_SHARE`` x the output's pixel count from it), the indices are flat into that window; otherwise
+    flat into the whole native map, one table per corner.
+    """
+    x0, y0, wc, hc = crop
+    H, W = out_hw
+    u = np.clip((np.arange(W) + 0.5) * (wc / W) - 0.5 + x0, 0, shape[1] - 1)
+    v = np.clip((np.arange(H) + 0.5) * (hc / H) - 0.5 + y0, 0, shape[0] - 1)
+    iu, iv = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    ju, jv = np.minimum(iu + 1, shape[1] - 1), np.minimum(iv + 1, shape[0] - 1)
+    nu = np.where(np.rint(u).astype(np.int64) != iu, ju, iu)
+    nv = np.where(np.rint(v).astype(np.int64) != iv, jv, iv)
+    g = {"down": wc >= W and hc >= H, "fu": (u - iu).astype(np.float32)[None, :],
+         "fv": (v - iv).astype(np.float32)[:, None], "window": None}
+    r0, r1, c0, c1 = int(iv.min()), int(jv.max()) + 1, int(iu.min()), int(ju.max()) + 1
+    if g["down"] and (r1 - r0) * (c1 - c0) <= WINDOW_SHARE * H * W:
+        n = c1 - c0
+        g["window"] = (slice(r0, r1), slice(c0, c1))
+        g["block"] = ((iv - r0)[:, None] * n + (iu - c0)[None, :]).reshape(-1)
+        g["near"] = ((nv - r0)[:, None] * n + (nu - c0)[None, :]).reshape(-1)
+    else:
+        n = shape[1]
+        g["corners"] = [(r[:, None] * n + c[None, :]).reshape(-1) for r, c in ((iv, iu), (iv, ju), (jv, iu), (jv, ju))]
+        g["near"] = (nv[:, None] * n + nu[None, :]).reshape(-1)
+    return g
+
+
+WINDOW_SHARE = 2.5  # see _depth_grid: a larger window costs more in its passes than four corner gathers
+_BLOCK_2X2 = np.ones((2, 2), np.uint8)
+
+
 def resample_depth(depth, plan: OutputPlan, edge_ratio: float = 1.05, max_depth=None) -> np.ndarray:
     """Resample dense depth (0 = invalid) to the output grid without blending across depth edges.
 
     Each output pixel centre maps to a sub-pixel source location (pixel-centre rule). Where its 2x2 source
-    neighbours are all valid and within ``edge_ratio`` of each other the value is bilinear (exact float
-    weights: cv2.remap quantises them to 1/32 px, centimetres on steep ground); elsewhere it is the nearest
-    neighbour, so no value is invented between a foreground edge and the background.
+    neighbours are all valid and within ``edge_ratio`` of each other the value is bilinear; elsewhere it is the
+    nearest neighbour, so no value is invented between a foreground edge and the background. The bilinear
+    weights are exact floats (when downscaling, cv2.resize on float32, which agrees with the float formula to an
+    ulp; cv2.remap would quantise them to 1/32 px, centimetres on steep ground).
 
-    With ``max_depth``, raw depth is accepted: non-finite, non-positive and > max_depth values count as 0
-    (invalid). The mask is applied to the gathered samples only, which gives the same result as masking the
-    whole native map first at a fraction of the cost.
+    Non-finite and non-positive values, and with ``max_depth`` values above it, count as 0 (invalid), so raw
+    depth is accepted. Masking touches only the samples used (the window the output covers, or the four
+    gathered neighbours), which gives the same result as masking the whole native map first.
     """
     d = np.asarray(depth, dtype=np.float32)
     x0, y0, wc, hc = plan.crop
     H, W = plan.out_hw
+    top = np.float32(np.inf if max_depth is None else max_depth)
 
     def valid(a):  # in place on a fresh array
-        if max_depth is not None:
-            a[~((a > 0) & (a <= max_depth))] = 0  # NaN and +inf fail one of the comparisons
+        a[~((a > 0) & (a <= top))] = 0  # NaN fails both comparisons
         return a
 
     if (H, W) == (hc, wc):
         return valid(d[y0:y0 + hc, x0:x0 + wc].copy())
-    u = np.clip((np.arange(W) + 0.5) * (wc / W) - 0.5 + x0, 0, d.shape[1] - 1)
-    v = np.clip((np.arange(H) + 0.5) * (hc / H) - 0.5 + y0, 0, d.shape[0] - 1)
-    iu, iv = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-    ju, jv = np.minimum(iu + 1, d.shape[1] - 1), np.minimum(iv + 1, d.shape[0] - 1)
-    fu, fv = (u - iu).astype(np.float32)[None, :], (v - iv).astype(np.float32)[:, None]
-    # rows first (contiguous copies), then columns: far cheaper than 2-D fancy-index gathers
-    row_i, row_j = d[iv], d[jv]
-    d00, d01 = valid(np.take(row_i, iu, axis=1)), valid(np.take(row_i, ju, axis=1))
-    d10, d11 = valid(np.take(row_j, iu, axis=1)), valid(np.take(row_j, ju, axis=1))
-    lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
-    hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
-    smooth = (lo > 0) & (hi <= lo * edge_ratio)
-    # the nearest neighbour is one of the four corners: rint(x) is floor(x) or floor(x) + 1
-    right = np.rint(u).astype(np.int64) != iu
-    near = np.where(right, d01, d00)
-    near_j = np.where(right, d11, d10)
-    lower = np.rint(v).astype(np.int64) != iv
-    near[lower] = near_j[lower]
+    g = _depth_grid(tuple(d.shape), tuple(int(x) for x in plan.crop), (int(H), int(W)))
+    ratio = np.float32(edge_ratio)
+    corners = None
+    if g["window"] is not None:  # a mild downscale: a few whole-array passes over the touched window
+        S = valid(d[g["window"]].copy())
+        # min and max of each 2x2 block, anchored at its top-left; the clamped last row/column repeats itself
+        lo = cv2.erode(S, _BLOCK_2X2, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+        hi = cv2.dilate(S, _BLOCK_2X2, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+        smooth = np.take(((lo > 0) & (hi <= lo * ratio)).reshape(-1), g["block"]).reshape(H, W)
+        out = np.take(S.reshape(-1), g["near"]).reshape(H, W)
+    else:  # a strong reduction or an upscale: gather only each output pixel's four neighbours
+        flat = d.reshape(-1)
+        corners = [valid(np.take(flat, i)) for i in g["corners"]]
+        lo = np.minimum(np.minimum(corners[0], corners[1]), np.minimum(corners[2], corners[3]))
+        hi = np.maximum(np.maximum(corners[0], corners[1]), np.maximum(corners[2], corners[3]))
+        smooth = ((lo > 0) & (hi <= lo * ratio)).reshape(H, W)
+        out = valid(np.take(flat, g["near"])).reshape(H, W)
     if smooth.any():
-        lin = (1 - fv) * ((1 - fu) * d00 + fu * d01) + fv * ((1 - fu) * d10 + fu * d11)
-        np.copyto(near, lin, where=smooth)
-    return near
+        if g["down"]:  # the formula's sample positions, on the unmasked crop (a masked neighbour is not smooth)
+            lin = cv2.resize(d[y0:y0 + hc, x0:x0 + wc], (W, H), interpolation=cv2.INTER_LINEAR)
+        else:
+            fu, fv = g["fu"], g["fv"]
+            d00, d01, d10, d11 = (c.reshape(H, W) for c in corners)
+            lin = (1 - fv) * ((1 - fu) * d00 + fu * d01) + fv * ((1 - fu) * d10 + fu * d11)
+        np.copyto(out, lin, where=smooth)
+    return out

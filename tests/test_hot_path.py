@@ -1,8 +1,9 @@
 """The conversion hot path: reduced JPEG decoding, BGR end to end, fused projection, raw dense-depth masking,
-the projection's own depth-check counts, the in-range PNG path, one BLAS thread.
+the edge-aware depth resampler, the projection's own depth-check counts, the in-range PNG path, one BLAS thread.
 
 Each fast path is checked against the plain computation it replaces (full decode + area resize, RGB round
-trip, transform then project, mask then resample), so a speed-up cannot silently change the output.
+trip, transform then project, mask then resample, the per-pixel resampling formula, counting the points, the
+general quantisation), so a speed-up cannot silently change the output.
 """
 
 import cv2
@@ -216,6 +217,55 @@ def test_reduced_undistortion_blends_no_border_where_the_valid_mask_says_valid(t
                                          imaging.Undistorter.oversample_for(applied), reduce=applied)
     assert applied > 1 and 0.5 < mask.mean() < 1.0
     assert out[mask].min() >= 250 and (out[~mask].min(axis=-1) < 250).mean() > 0.99
+
+
+def _resample_reference(d, plan, edge_ratio=1.05, max_depth=150.0):
+    """The resampling rule pixel by pixel: bilinear where the 2x2 neighbours are valid and within edge_ratio,
+    else the nearest neighbour; invalid (non-finite, <= 0, > max_depth) samples are 0."""
+    d = np.where(np.isfinite(d) & (d > 0) & (d <= max_depth), d, 0).astype(np.float64)
+    x0, y0, wc, hc = plan.crop
+    H, W = plan.out_hw
+    out = np.zeros((H, W))
+    smooth = np.zeros((H, W), bool)
+    for y in range(H):
+        v = min(max((y + 0.5) * hc / H - 0.5 + y0, 0), d.shape[0] - 1)
+        iv = int(np.floor(v))
+        jv = min(iv + 1, d.shape[0] - 1)
+        for x in range(W):
+            u = min(max((x + 0.5) * wc / W - 0.5 + x0, 0), d.shape[1] - 1)
+            iu = int(np.floor(u))
+            ju = min(iu + 1, d.shape[1] - 1)
+            q = d[[iv, iv, jv, jv], [iu, ju, iu, ju]]
+            if q.min() > 0 and q.max() <= q.min() * edge_ratio:
+                fu, fv = u - iu, v - iv
+                out[y, x] = (1 - fv) * ((1 - fu) * q[0] + fu * q[1]) + fv * ((1 - fu) * q[2] + fu * q[3])
+                smooth[y, x] = True
+            else:
+                out[y, x] = d[jv if round(v) != iv else iv, ju if round(u) != iu else iu]
+    return out, smooth
+
+
+@pytest.mark.parametrize("native_hw,size,path", [((90, 160), (112, 56), "window"),    # mild downscale
+                                                 ((300, 480), (112, 56), "corners"),  # strong reduction
+                                                 ((40, 64), (112, 56), "corners")])   # upscale
+def test_depth_resampler_paths_follow_the_per_pixel_rule(native_hw, size, path):
+    rng = np.random.default_rng(11)
+    h, w = native_hw
+    y, x = np.mgrid[0:h, 0:w]
+    raw = (8 + 0.05 * x + 0.03 * y).astype(np.float32)  # smooth ground: bilinear
+    raw[(x // 9 + y // 7) % 5 == 0] = 40.0               # hard edges: nearest
+    raw[rng.random(raw.shape) < 0.03] = np.nan
+    raw[rng.random(raw.shape) < 0.02] = 400.0            # beyond max_depth
+    raw[rng.random(raw.shape) < 0.02] = -1.0
+    K = np.array([[0.8 * w, 0, 0.52 * w], [0, 0.8 * w, 0.47 * h], [0, 0, 1]])
+    plan = imaging.plan_output(K, raw.shape, size=size)
+    g = imaging._depth_grid(raw.shape, tuple(plan.crop), tuple(plan.out_hw))
+    assert (g["window"] is not None) == (path == "window")
+    want, smooth = _resample_reference(raw, plan)
+    got = imaging.resample_depth(raw, plan, max_depth=150.0)
+    assert got.dtype == np.float32 and 0.2 < smooth.mean() < 0.9
+    np.testing.assert_array_equal(got[~smooth], want[~smooth].astype(np.float32))  # nearest: exact
+    np.testing.assert_allclose(got[smooth], want[smooth], rtol=3e-7, atol=0)      # bilinear: to an ulp
 
 
 def test_projection_counts_what_the_depth_check_needs():
