@@ -4,7 +4,7 @@
 Per interleaved round, in fresh processes (bench/convbench.py): the real runner with one worker (default clip
 options: 518 wide, CAM_FRONT, no extra sweeps) from the 13 JSON tables to packed shards + manifest, then the
 floor (bench/floor.py, defined in bench/README.md) on the same 40 keyframes. The figure is worker CPU time per
-frame over the floor's; start-up (nuscenes-devkit import, table load) and packing are reported on their own.
+frame over the floor's; start-up (module imports, table load) and packing are reported on their own.
 
     python bench/bench_nuscenes.py                     # writes bench_out/nuscenes_native once (~2 min)
     python bench/bench_nuscenes.py --samples 40 --repeat 5
@@ -65,7 +65,7 @@ def main():
     write_fixture(root, a.samples, a.lidar_azimuth)
     n_pts = next((root / "samples" / "LIDAR_TOP").glob("*.pcd.bin")).stat().st_size // 20
     label = "nuScenes"
-    res = convbench.rounds(__file__, [(label, "nuscenes", str(root), SOURCE_OPTIONS, ("nuscenes.nuscenes",))],
+    res = convbench.rounds(__file__, [(label, "nuscenes", str(root), SOURCE_OPTIONS, ("gwdata.convert", "gwdata.sources.nuscenes"))],
                            a.repeat)
     convbench.report(res, {label: f"1600×900 JPEG + {n_pts}-point `.pcd.bin`, {CAMERA}"}, a.repeat)
 

@@ -55,7 +55,7 @@ def commit() -> str:
 def child_convert(source: str, root: str, source_options: dict, preload=()) -> dict:
     """One conversion with one worker. Times (CPU and wall): the whole call, the per-scene worker calls, the
     final packing; start-up is the rest (source discovery, table loading). ``preload`` modules are imported
-    first and timed on their own (e.g. the nuScenes devkit)."""
+    first and timed on their own (e.g. the source module)."""
     import cv2
 
     cv2.setNumThreads(1)

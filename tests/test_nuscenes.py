@@ -4,6 +4,8 @@ checked against the world's exact geometry and against nuscenes-devkit's own pro
 import json
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +19,7 @@ from gwdata.assembly import SKIP_OBSERVED_MISSING, SKIP_SHORT_CHAIN, ClipOptions
 from gwdata.convert import convert
 from gwdata.errors import BadInput, GwdataError, SkipScene
 from gwdata.sources.nuscenes import NuScenesSource, interpolate_messages
+from gwdata.sources.nuscenes_tables import can_messages, load_tables, official_splits
 from gwdata.synth import PinholeCamera
 from gwdata.synth.world import nuscenes_cameras
 from gwdata.synth.nuscenes_writer import CAMERA_LEAD_US, STEERING_RATIO, SceneSpec, write_nuscenes
@@ -118,6 +121,73 @@ def test_devkit_loads_fixture(raw, nusc):
     assert len(can.get_messages("scene-0001", "pose")) > 250
     with pytest.raises(Exception):
         can.get_messages("scene-0161", "pose")  # the devkit knows this scene has no CAN data
+
+
+def test_our_tables_link_records_as_the_devkit_does(raw, nusc):
+    ours = load_tables(raw[0], VERSION)
+    assert ours.problems == []
+    for name in ("scene", "sample", "sample_data", "sample_annotation", "calibrated_sensor", "ego_pose"):
+        assert [r["token"] for r in getattr(ours, name)] == [r["token"] for r in getattr(nusc, name)], name
+    for s in nusc.sample:
+        mine = ours.get("sample", s["token"])
+        assert mine["data"] == s["data"] and mine["anns"] == s["anns"]
+    assert sum(len(s["anns"]) for s in nusc.sample) > 100
+    for a in nusc.sample_annotation:
+        assert ours.get("sample_annotation", a["token"])["category_name"] == a["category_name"]
+    for sd in nusc.sample_data:
+        m = ours.get("sample_data", sd["token"])
+        assert (m["channel"], m["sensor_modality"]) == (sd["channel"], sd["sensor_modality"])
+
+
+def test_official_splits_are_the_devkits():
+    from nuscenes.utils import splits
+    want = splits.create_splits_scenes()
+    assert {k: set(v) for k, v in official_splits().items()} == {k: set(v) for k, v in want.items()}
+
+
+def test_malformed_tables_and_can_files_are_one_line_errors(raw, tmp_path):
+    root = raw[0]
+
+    def broken(table, text):
+        bad = tmp_path / f"{table}_{len(text or '')}"
+        shutil.copytree(root / VERSION, bad / VERSION)
+        path = bad / VERSION / f"{table}.json"
+        path.unlink() if text is None else path.write_text(text)
+        with pytest.raises(BadInput) as e:
+            NuScenesSource(str(bad), dict(SRC_OPTS)).list_scenes()
+        assert str(path) in str(e.value) and "\n" not in str(e.value)
+        return str(e.value)
+
+    assert "table is missing" in broken("sensor", None)
+    assert "not valid JSON" in broken("ego_pose", '[{"token": "a"')
+    assert "not a JSON list" in broken("scene", '{"token": "a"}')
+    assert "record 1 is not a JSON object" in broken("log", '[{"token": "a"}, 7]')
+    assert "record 0 has no token" in broken("sample", '[{"timestamp": 1}]')
+    assert can_messages(root, "scene-0161", "pose")[1] == "scene-0161 has no CAN bus data (a known gap of the " \
+                                                          "CAN expansion)"
+    assert "not scene-NNNN" in can_messages(root, "scene-1", "pose")[1]
+    assert "is absent" in can_messages(root, "scene-0003", "ms_imu")[1]
+    assert len(can_messages(root, "scene-0001", "pose")[0]) > 250
+    can = tmp_path / "can"
+    shutil.copytree(root / "can_bus", can / "can_bus")
+    for text, why in (("[{", "not valid JSON"), ('{"utime": 1}', "not a JSON list of message objects")):
+        (can / "can_bus" / "scene-0001_pose.json").write_text(text)
+        with pytest.raises(BadInput, match=why) as e:
+            can_messages(can, "scene-0001", "pose")
+        assert "scene-0001_pose.json" in str(e.value)
+
+
+def test_conversion_never_imports_the_devkit(raw, tmp_path):
+    """The devkit is the tests' oracle; converting must not pay its ~1.5 s import (scikit-learn, matplotlib)."""
+    code = ("import sys; import gwdata.convert as r; from gwdata.assembly import ClipOptions; "
+            f"s = r.convert('nuscenes', {str(raw[0])!r}, {str(tmp_path / 'out')!r}, ClipOptions(width=112), "
+            f"{SRC_OPTS!r}, workers=1, progress=False, echo=lambda *a: None); "
+            "print(s.clips, sorted(m for m in sys.modules if m.split('.')[0] in ('nuscenes', 'sklearn', "
+            "'matplotlib')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    clips, modules = out.stdout.split(" ", 1)
+    assert int(clips) > 0 and modules.strip() == "[]"
 
 
 # ------------------------------------------------------------------------------------------------ geometry

@@ -1,7 +1,9 @@
-"""nuScenes v1.0 source (`gwdata convert nuscenes`), read through nuscenes-devkit.
+"""nuScenes v1.0 source (`gwdata convert nuscenes`), read from its JSON tables and CAN bus files.
 
-Format facts: ../shared/formats/nuscenes.md. The devkit's ``NuScenes(version, dataroot)`` is loaded once, in the
-parent (:meth:`NuScenesSource.list_scenes`); each scene becomes a :class:`SceneTask` whose payload holds every
+Format facts: ../shared/formats/nuscenes.md. The tables are loaded once, in the parent
+(:meth:`NuScenesSource.list_scenes`), by :mod:`.nuscenes_tables`, which adds the devkit's reverse-index links
+without importing nuscenes-devkit (the devkit stays the test oracle: it must load the same fixture, and its
+projection must agree with ours). Each scene becomes a :class:`SceneTask` whose payload holds every
 per-frame record the worker needs (file paths, calibrations and ego poses as float64 4x4, timestamps, agent
 boxes), so workers never load the tables. Workers only read the scene's two CAN bus JSON files.
 
@@ -29,9 +31,9 @@ Mapping (T_a_b maps b -> a):
   (:func:`fill_motion_from_poses`) and keep steering unknown (NaN). The driving command is left to the
   assembly's documented trajectory rule.
 
-Table rows that point nowhere are found while loading (a tolerant subclass of the devkit drops them before its
-reverse indexing, which would otherwise abort the whole load) and turn the affected scene into an error entry;
-the other scenes convert.
+Table rows that point nowhere are found while loading (dropped before the reverse-index links, which would
+otherwise abort the whole load, as they do in the devkit) and turn the affected scene into an error entry; the
+other scenes convert.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from ..paths import inside
 from .base import (AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo,
                    fill_motion_from_poses, known_cameras, read_bytes, split_camera_option,
                    unknown_signals)
+from .nuscenes_tables import can_messages, load_tables, official_splits
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 LIDAR = "LIDAR_TOP"
@@ -83,122 +86,6 @@ def pose_matrix(record) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------------------------
-# Loading the tables (parent process)
-
-
-def _drop_dangling(nusc) -> list:
-    """Remove rows the devkit's reverse indexing would crash on; return [(scene_token or None, message)].
-
-    Checked: annotation -> sample, instance -> category; sample_data -> calibrated_sensor -> sensor; keyframe
-    sample_data -> sample; every log covered by a map record. Runs on the loaded tables, before indexing.
-    """
-    root = os.path.join(nusc.dataroot, nusc.version)
-    tok = {name: {r.get("token"): r for r in getattr(nusc, name)} for name in
-           ("sample", "instance", "category", "calibrated_sensor", "sensor", "log")}
-    problems = []
-
-    def scene_of(sample_token):
-        s = tok["sample"].get(sample_token)
-        return s.get("scene_token") if s else None
-
-    def where(table):
-        return os.path.join(root, f"{table}.json")
-
-    kept = []
-    for r in nusc.sample_annotation:
-        inst = tok["instance"].get(r.get("instance_token"))
-        if "token" not in r:
-            problems.append((None, f"{where('sample_annotation')}: a record has no token"))
-        elif r.get("sample_token") not in tok["sample"]:
-            problems.append((None, f"{where('sample_annotation')}: record {r['token']} points to sample "
-                                   f"{r.get('sample_token')!r}, which does not exist"))
-        elif inst is None:
-            problems.append((scene_of(r["sample_token"]), f"{where('sample_annotation')}: record {r['token']} "
-                             f"points to instance {r.get('instance_token')!r}, which does not exist"))
-        elif inst.get("category_token") not in tok["category"]:
-            problems.append((scene_of(r["sample_token"]), f"{where('instance')}: record {inst['token']} points to "
-                             f"category {inst.get('category_token')!r}, which does not exist"))
-        else:
-            kept.append(r)
-    nusc.sample_annotation = kept
-
-    kept = []
-    for r in nusc.sample_data:
-        cs = tok["calibrated_sensor"].get(r.get("calibrated_sensor_token"))
-        scene = scene_of(r.get("sample_token"))
-        if "token" not in r:
-            problems.append((scene, f"{where('sample_data')}: a record has no token"))
-        elif cs is None:
-            problems.append((scene, f"{where('sample_data')}: record {r['token']} points to calibrated_sensor "
-                                    f"{r.get('calibrated_sensor_token')!r}, which does not exist"))
-        elif cs.get("sensor_token") not in tok["sensor"]:
-            problems.append((scene, f"{where('calibrated_sensor')}: record {cs['token']} points to sensor "
-                                    f"{cs.get('sensor_token')!r}, which does not exist"))
-        elif r.get("is_key_frame") and r.get("sample_token") not in tok["sample"]:
-            problems.append((None, f"{where('sample_data')}: keyframe {r['token']} points to sample "
-                                   f"{r.get('sample_token')!r}, which does not exist"))
-        else:
-            kept.append(r)
-    nusc.sample_data = kept
-
-    if nusc.map and "log_tokens" in nusc.map[0]:
-        covered = {t for m in nusc.map for t in m.get("log_tokens", [])}
-        for log in [lg for lg in nusc.log if lg.get("token") not in covered]:
-            # The maps are not needed for conversion: keep the log's scenes, but the devkit needs coverage.
-            problems.append((None, f"{where('log')}: log {log.get('token')} ({log.get('logfile')}) is covered by "
-                                   "no map record (its scenes still convert)"))
-            nusc.log.remove(log)
-    return problems
-
-
-_TOLERANT = None
-
-
-def _tolerant_class():
-    """A NuScenes subclass that names the file of a bad table and drops dangling rows before indexing."""
-    global _TOLERANT
-    if _TOLERANT is None:
-        from nuscenes.nuscenes import NuScenes
-
-        class TolerantNuScenes(NuScenes):
-            def __load_table__(self, table_name):
-                path = os.path.join(self.table_root, f"{table_name}.json")
-                try:
-                    table = super().__load_table__(table_name)
-                except FileNotFoundError:
-                    raise BadInput("table is missing", path) from None
-                except ValueError as e:
-                    raise BadInput(f"table is not valid JSON ({e})", path) from None
-                if not isinstance(table, list):
-                    raise BadInput("table is not a JSON list of records", path)
-                return table
-
-            def __make_reverse_index__(self, verbose):
-                self.gwdata_problems = _drop_dangling(self)
-                super().__make_reverse_index__(verbose)
-
-        _TOLERANT = TolerantNuScenes
-    return _TOLERANT
-
-
-def load_tables(root, version: str):
-    """NuScenes(version, dataroot) with dangling rows dropped; ``.gwdata_problems`` lists what was dropped."""
-    cls = _tolerant_class()
-    table_root = os.path.join(str(root), version)
-    if not os.path.isdir(table_root):
-        found = sorted(p.name for p in Path(root).glob("v1.0-*") if p.is_dir())
-        raise GwdataError(f"no table folder for version {version} (found: {', '.join(found) or 'none'})", table_root)
-    try:
-        return cls(version=version, dataroot=str(root), verbose=False)
-    except GwdataError:
-        raise
-    except AssertionError as e:  # e.g. a map mask PNG named by map.json is absent
-        raise GwdataError(f"nuscenes-devkit cannot load the tables: {e}", table_root) from None
-    except (KeyError, IndexError, TypeError) as e:
-        raise GwdataError(f"nuscenes-devkit cannot index the tables ({type(e).__name__}: {e})", table_root) from None
-
-
-# --------------------------------------------------------------------------------------------------------------
 # Scene payloads (parent process)
 
 
@@ -207,7 +94,7 @@ class _Tables:
 
     def __init__(self, nusc):
         self.nusc = nusc
-        self.root = os.path.join(nusc.dataroot, nusc.version)
+        self.root = nusc.root
 
     def get(self, table, token, referrer):
         try:
@@ -343,11 +230,10 @@ def scene_payload(tb: _Tables, scene: dict, cameras, n_sweeps: int, annotated: b
 
 
 def _official_split(name: str, version: str) -> str:
-    from nuscenes.utils import splits
-
     suffix = version.split("-")[-1]
+    splits = official_splits()
     for split, ver in SPLIT_VERSION.items():
-        if ver == suffix and split not in ("train_detect", "train_track") and name in getattr(splits, split):
+        if ver == suffix and split not in ("train_detect", "train_track") and name in splits[split]:
             return split
     return ""
 
@@ -399,21 +285,10 @@ def _can_messages(can_root, scene: str, message: str):
 
     A present but unreadable file is bad input (raises BadInput naming it).
     """
-    from nuscenes.can_bus.can_bus_api import NuScenesCanBus
-
+    msgs, reason = can_messages(can_root, scene, message)
+    if msgs is None:
+        return None, reason
     path = os.path.join(can_root, "can_bus", f"{scene}_{message}.json")
-    try:
-        msgs = NuScenesCanBus(dataroot=can_root).get_messages(scene, message, print_warnings=False)
-    except AssertionError:
-        return None, f"scene name {scene!r} is not scene-NNNN, the CAN bus API cannot look it up"
-    except FileNotFoundError:
-        return None, f"no CAN {message} messages ({path} is absent)"
-    except ValueError as e:
-        raise BadInput(f"CAN bus file is not valid JSON ({e})", path) from None
-    except Exception as e:  # the devkit raises a bare Exception for scenes known to have no CAN data
-        return None, str(e).replace("Error: ", "")
-    if not isinstance(msgs, list) or not msgs:
-        return None, f"no CAN {message} messages in {path}"
     try:
         utime = np.array([int(m["utime"]) for m in msgs], np.int64)
     except (KeyError, TypeError, ValueError) as e:
@@ -466,7 +341,7 @@ def _parse_cameras(spec) -> tuple:
 
 class NuScenesSource(Source):
     info = SourceInfo(name="nuscenes", version="1", ego_origin="rear_axle_ground", depth_kind="lidar",
-                      default_camera="CAM_FRONT", cameras=CAMERAS, description="nuScenes v1.0 (nuscenes-devkit)")
+                      default_camera="CAM_FRONT", cameras=CAMERAS, description="nuScenes v1.0 (JSON tables, CAN bus expansion)")
     split_help = ("Official split to keep, within --version: mini_train, mini_val, train, val, train_detect, "
                   "train_track or test (default: every scene of the --version).")
     cameras_help = ("Camera name (CAM_FRONT, CAM_FRONT_LEFT/RIGHT, CAM_BACK, CAM_BACK_LEFT/RIGHT), "
@@ -510,7 +385,7 @@ class NuScenesSource(Source):
         return found[0]
 
     def _resolve_can(self, can_bus):
-        """The dataroot NuScenesCanBus wants (the folder that holds can_bus/), or None without CAN data."""
+        """The folder that holds can_bus/, or None without CAN data."""
         if can_bus:
             p = Path(can_bus)
             if (p / "can_bus").is_dir():
@@ -534,12 +409,11 @@ class NuScenesSource(Source):
         nusc = load_tables(self.root, self.version)
         tb = _Tables(nusc)
         problems = {}
-        for scene_token, msg in nusc.gwdata_problems:
+        for scene_token, msg in nusc.problems:
             problems.setdefault(scene_token, []).append(msg)
         scenes = list(nusc.scene)
         if self.split:
-            from nuscenes.utils import splits
-            wanted = set(splits.create_splits_scenes()[self.split])
+            wanted = official_splits()[self.split]
             scenes = [s for s in scenes if s["name"] in wanted]
         tasks = []
         annotated = len(nusc.sample_annotation) > 0  # v1.0-test ships no annotations: agents unknown, not empty
@@ -638,5 +512,5 @@ class NuScenesSource(Source):
         return np.frombuffer(data, dtype="<f4").reshape(-1, 5)[:, :3].astype(np.float64)
 
 
-__all__ = ["NuScenesSource", "agent_class", "can_signals", "interpolate_messages", "load_tables", "pose_matrix",
-           "scene_payload", "CAMERAS", "LIDAR"]
+__all__ = ["NuScenesSource", "agent_class", "can_signals", "interpolate_messages", "pose_matrix", "scene_payload",
+           "CAMERAS", "LIDAR"]
