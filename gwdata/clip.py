@@ -110,10 +110,17 @@ def encode_jpeg_bgr(bgr) -> bytes:
 
 
 def decode_jpeg(data: bytes) -> np.ndarray:
+    """JPEG bytes -> (H, W, 3) uint8 RGB (the inverse of encode_jpeg)."""
+    # cvtColor, not a reversed-view copy: 0.02 ms against 2 ms for a 518x294 frame
+    return cv2.cvtColor(decode_jpeg_bgr(data), cv2.COLOR_BGR2RGB)
+
+
+def decode_jpeg_bgr(data: bytes) -> np.ndarray:
+    """JPEG bytes -> (H, W, 3) uint8 BGR, as OpenCV decodes it (the inverse of encode_jpeg_bgr)."""
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError("image member is not a decodable JPEG")
-    return bgr[..., ::-1].copy()
+    return bgr
 
 
 _NPY_HEADERS = {}

@@ -309,3 +309,12 @@ def test_conversion_runs_blas_single_threaded(monkeypatch, tmp_path):
     assert seen and all(n == [1] * len(n) for n in seen)
     with one_blas_thread():
         assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")
+
+
+def test_jpeg_decoders_pair_with_the_encoders_in_each_channel_order():
+    rgb = cv2.cvtColor(_scene_image(126, 224, seed=2), cv2.COLOR_BGR2RGB)
+    data = clipfmt.encode_jpeg(rgb)
+    assert data == clipfmt.encode_jpeg_bgr(np.ascontiguousarray(rgb[..., ::-1]))
+    back = clipfmt.decode_jpeg(data)
+    assert back.flags.c_contiguous and np.array_equal(back, clipfmt.decode_jpeg_bgr(data)[..., ::-1])
+    assert np.mean(np.abs(back.astype(int) - rgb)) < 3

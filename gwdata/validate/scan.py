@@ -137,14 +137,14 @@ class ChunkScanner:
 
     # ------------------------------------------------------------------ frames (decoded once)
     def _frame(self, meta, i: int, members: dict):
-        """(image or None, depth or None, first time seen, frame key) of clip frame i."""
+        """(BGR image or None, depth or None, first time seen, frame key) of clip frame i (the checks need no RGB)."""
         key = (meta.get("segment"), int(meta.get("segment_start", 0)) + i, meta["frame_tokens"][i])
         hit = self._frames.get(key)
         if hit is not None:
             return hit[0], hit[1], False, key
         jpg = members.get(clipfmt.image_member(i))
         png = members.get(clipfmt.depth_member(i))
-        image = clipfmt.decode_jpeg(jpg) if jpg is not None else None
+        image = clipfmt.decode_jpeg_bgr(jpg) if jpg is not None else None
         depth = clipfmt.decode_depth_png(png) if png is not None else None
         self._frames.put(key, (image, depth))
         return image, depth, True, key
