@@ -165,8 +165,60 @@ def encode_npz(arrays: dict) -> bytes:
 
 
 def decode_npz(data: bytes) -> dict:
+    """.npz bytes -> {name: array} (the inverse of encode_npz; any other npz is read by ``np.load``).
+
+    The layout encode_npz writes (stored members without extra fields, .npy 1.0 headers) is parsed directly,
+    with each member's CRC checked and the .npy headers parsed once per distinct header: ``np.load`` spends
+    most of a clip's geometry decode in zipfile and in evaluating every header.
+    """
+    try:
+        return _decode_own_npz(data)
+    except _NotOwnLayout:
+        pass
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
+
+
+class _NotOwnLayout(Exception):
+    pass
+
+
+_NPY_SPECS = {}  # .npy header bytes -> (shape, dtype)
+_LOCAL = struct.Struct("<IHHHHHIIIHH")
+
+
+def _decode_own_npz(data: bytes) -> dict:
+    out, pos, view = {}, 0, memoryview(data)
+    try:
+        while data[pos:pos + 4] == b"PK\x03\x04":
+            _, _, flags, method, _, _, crc, csize, usize, nlen, elen = _LOCAL.unpack_from(data, pos)
+            start = pos + _LOCAL.size + nlen
+            end = start + csize
+            name = bytes(view[pos + _LOCAL.size:start]).decode()
+            if flags or method or elen or csize != usize or end > len(data) or not name.endswith(".npy") \
+                    or zlib.crc32(view[start:end]) != crc or bytes(view[start:start + 8]) != b"\x93NUMPY\x01\x00":
+                raise _NotOwnLayout
+            body = start + 10 + struct.unpack_from("<H", data, start + 8)[0]
+            head = bytes(view[start:body])
+            spec = _NPY_SPECS.get(head)
+            if spec is None:
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(io.BytesIO(head[8:]))
+                if fortran or dtype.hasobject:
+                    raise _NotOwnLayout
+                spec = _NPY_SPECS[head] = (shape, dtype)
+            shape, dtype = spec
+            count = int(np.prod(shape, dtype=np.int64))
+            if body + count * dtype.itemsize != end:
+                raise _NotOwnLayout
+            # a copy: np.load's arrays are writable and own their memory, and so are these
+            out[name[:-4]] = np.frombuffer(data, dtype, count=count, offset=body).reshape(shape).copy() if count \
+                else np.empty(shape, dtype)
+            pos = end
+    except (struct.error, UnicodeDecodeError, ValueError):
+        raise _NotOwnLayout from None
+    if not out or data[pos:pos + 4] != b"PK\x01\x02":
+        raise _NotOwnLayout
+    return out
 
 
 def _check(name, arr, shape, dtype):

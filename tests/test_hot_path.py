@@ -318,3 +318,28 @@ def test_jpeg_decoders_pair_with_the_encoders_in_each_channel_order():
     back = clipfmt.decode_jpeg(data)
     assert back.flags.c_contiguous and np.array_equal(back, clipfmt.decode_jpeg_bgr(data)[..., ::-1])
     assert np.mean(np.abs(back.astype(int) - rgb)) < 3
+
+
+def test_own_npz_reader_equals_np_load_and_falls_back_for_other_npz():
+    import io
+    import zipfile
+    arrays = {"rel_pose": np.random.default_rng(1).random((8, 4, 4)), "valid": np.array([True, False, True]),
+              "track_ids": np.array(["a", "bcd"]), "boxes": np.zeros((0, 7), np.float32),
+              "count": np.arange(12, dtype=np.int64).reshape(3, 4)}
+    data = clipfmt.encode_npz(arrays)
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        want = {k: z[k] for k in z.files}
+    got = clipfmt._decode_own_npz(data)  # the fast path itself, not its fallback
+    assert list(got) == list(want)
+    for k in want:
+        assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape and np.array_equal(got[k], want[k])
+        assert got[k].flags.writeable and got[k].flags.owndata
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)  # zipfile's layout (zip64 extras): read by np.load
+    with pytest.raises(clipfmt._NotOwnLayout):
+        clipfmt._decode_own_npz(buf.getvalue())
+    assert all(np.array_equal(clipfmt.decode_npz(buf.getvalue())[k], arrays[k]) for k in arrays)
+    bad = bytearray(data)
+    bad[120] ^= 1  # inside the first member: its CRC no longer matches
+    with pytest.raises(zipfile.BadZipFile):
+        clipfmt.decode_npz(bytes(bad))
