@@ -270,3 +270,12 @@ def resample_depth(depth, plan: OutputPlan, edge_ratio: float = 1.05, max_depth=
             lin = (1 - fv) * ((1 - fu) * d00 + fu * d01) + fv * ((1 - fu) * d10 + fu * d11)
         np.copyto(out, lin, where=smooth)
     return out
+
+
+def mask_pixels(mask) -> tuple:
+    """(rows, cols) int64 of the True pixels of a 2-D mask in row-major order, as ``np.nonzero`` gives them.
+
+    A flat index and a divmod: numpy 1.26's 2-D nonzero takes ~7x longer (0.5 ms for a 518x294 mask).
+    """
+    m = np.asarray(mask)
+    return np.divmod(np.flatnonzero(m), m.shape[1])

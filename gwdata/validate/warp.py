@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..imaging import mask_pixels
+
 
 def _bilinear_inverse_depth(depth, u, v, ratio):
     H, W = depth.shape
@@ -38,7 +40,8 @@ class SparseTarget:
     At a query point the valid pixels of a (2 rx + 1) x (2 ry + 1) window around its nearest pixel are fitted
     with an affine function of (u, v) by least squares, which is exact for a planar surface (inverse depth is
     affine in the image for a plane), and the fit is evaluated at the sub-pixel query position. Window sums
-    come from prefix sums of the returns' moments, two lookups per window row and query. A fit is refused where fewer than 6
+    come from prefix sums of the returns' moments, two lookups per window row and query (through a dense table
+    of how many returns precede each pixel, not a search). A fit is refused where fewer than 6
     pixels support it, where they do not span both image directions (one scan line), or where its RMS residual
     exceeds ``fit_rel`` of the value (the window straddles a depth step).
     """
@@ -50,23 +53,24 @@ class SparseTarget:
         self.rx, self.ry = max(2, int(np.ceil(0.012 * W))), max(3, int(np.ceil(0.04 * H)))
         self.fit_rel = fit_rel
         self.W, self.H = W, H
-        v, u = np.nonzero(depth > 0)  # row-major: sorted by (row, column)
+        v, u = mask_pixels(depth > 0)  # row-major: sorted by (row, column)
         inv = 1.0 / depth[v, u].astype(np.float64)
         uc, vc = u - W / 2.0, v - H / 2.0  # centred coordinates keep the sums well conditioned
         terms = np.stack([np.ones_like(inv), uc, vc, uc * uc, uc * vc, vc * vc, inv, inv * uc, inv * vc, inv * inv], 1)
         # prefix sums of the 10 moments over the returns in row-major order: the returns of one row inside a
-        # column range are one contiguous run, so a window sum is two lookups per row of the window
-        self.stride = W + 2 * self.rx + 2
-        self.keys = v.astype(np.int64) * self.stride + u
+        # column range are one contiguous run, so a window sum is two lookups per row of the window.
+        # before[r * W + c]: the number of returns ahead of pixel (r, c) in row-major order (c = W: the row's end)
+        self.before = np.concatenate([[0], np.cumsum((depth > 0).reshape(-1), dtype=np.int64)])
         self.prefix = np.concatenate([np.zeros((1, 10)), np.cumsum(terms, 0)])
 
     def _window_sums(self, pu, pv):
         u0, u1 = np.clip(pu - self.rx, 0, self.W), np.clip(pu + self.rx + 1, 0, self.W)
         out = np.zeros((pu.size, 10))
         for dr in range(-self.ry, self.ry + 1):
-            row = (pv + dr) * self.stride
-            lo = np.searchsorted(self.keys, row + u0)
-            hi = np.searchsorted(self.keys, row + u1)
+            r = pv + dr
+            base = np.clip(r, 0, self.H - 1) * self.W
+            lo = self.before[base + u0]
+            hi = np.where((r >= 0) & (r < self.H), self.before[base + u1], lo)  # rows off the image: empty
             out += self.prefix[hi] - self.prefix[lo]
         return out
 
@@ -112,7 +116,7 @@ def warp_residuals(depth_prev, K_prev, depth_cur, K_cur, rel, kind: str, th, tar
     H, W = depth_cur.shape
     step = int(np.ceil(np.sqrt(H * W / 10000))) if kind == "dense" else 1
     # dense: a regular grid of about 10000 pixels keeps frames cheap; the median is stable
-    v, u = np.nonzero(depth_prev[::step, ::step] > 0)
+    v, u = mask_pixels(depth_prev[::step, ::step] > 0)
     v, u = v * step, u * step
     z = depth_prev[v, u].astype(np.float64)
     K = np.asarray(K_prev, dtype=np.float64)
