@@ -1,10 +1,12 @@
-"""The validator's numerical kernels against plain computations: the sparse-depth window sums and the fast 2-D
-nonzero."""
+"""The validator's numerical kernels against plain computations: the sparse-depth window sums, the dense
+depth-edge rule, the vectorised sub-grid peaks of the bootstrap, and the fast 2-D nonzero."""
 
 import numpy as np
+import pytest
 
 from gwdata import imaging
-from gwdata.validate import warp
+from gwdata.validate import alignment, warp
+from gwdata.validate.thresholds import thresholds_for
 
 
 def test_sparse_window_sums_equal_a_loop_over_the_window():
@@ -23,6 +25,63 @@ def test_sparse_window_sums_equal_a_loop_over_the_window():
                     i, uc, vc = 1.0 / float(depth[v, u]), u - W / 2.0, v - H / 2.0
                     want += [1, uc, vc, uc * uc, uc * vc, vc * vc, i, i * uc, i * vc, i * i]
         np.testing.assert_allclose(got[k], want, rtol=1e-9, atol=1e-9)
+
+
+def test_dense_depth_edges_follow_the_rule():
+    rng = np.random.default_rng(1)
+    th = thresholds_for("dense")
+    step = 1 + th.align_depth_step
+    d = np.repeat(np.repeat(rng.uniform(3, 40, (6, 8)), 5, 0), 5, 1).astype(np.float32)  # blocks: edges
+    d[rng.random(d.shape) < 0.05] = 0  # unknown pixels: a known/unknown pair is an edge too
+    want = []
+    for dv, du in ((0, 1), (1, 0)):  # the horizontal pairs first, each pass in row-major order
+        for v in range(d.shape[0] - dv):
+            for u in range(d.shape[1] - du):
+                a, b = float(d[v, u]), float(d[v + dv, u + du])
+                known = [x for x in (a, b) if x > 0]
+                if known and (len(known) == 1 or max(a, b) >= np.float32(step) * np.float32(min(a, b))):
+                    want.append((u + 0.5 * du, v + 0.5 * dv, min(known)))
+    x, y, z = alignment.depth_edges(d, "dense", th)
+    assert 50 < len(want) < alignment.MAX_EDGE_POINTS
+    np.testing.assert_array_equal(np.stack([x, y, z], 1), np.array(want))
+
+
+def _peak_one(curve, axes):
+    """The sub-grid peak of one score grid, written plainly: argmax, then a parabola through each axis'
+    neighbours (offset clipped to half a step), or the grid value at the border (not interior)."""
+    i = np.unravel_index(int(np.argmax(curve)), curve.shape)
+    out, interior = [], True
+    for ax, vals in enumerate(axes):
+        k = i[ax]
+        if len(vals) == 1:
+            out.append(vals[0])
+        elif 0 < k < len(vals) - 1:
+            a = curve[tuple(k - 1 if j == ax else i[j] for j in range(3))]
+            b = curve[tuple(k + 1 if j == ax else i[j] for j in range(3))]
+            den = a - 2 * curve[i] + b
+            off = 0.5 * (a - b) / den if den < 0 else 0.0
+            out.append(vals[k] + float(np.clip(off, -0.5, 0.5)) * (vals[1] - vals[0]))
+        else:
+            interior = False
+            out.append(vals[k])
+    return out, interior
+
+
+@pytest.mark.parametrize("kind", ["lidar", "dense"])
+def test_vectorised_peaks_equal_the_plain_peak(kind):
+    axes = alignment.grid(thresholds_for(kind))
+    rng = np.random.default_rng(2)
+    shape = tuple(len(a) for a in axes)
+    curves = rng.random((300,) + shape)
+    bump = np.exp(-sum(np.meshgrid(*[np.linspace(-2, 2, n) ** 2 * (n > 1) for n in shape], indexing="ij")))
+    curves[:100] += 3 * bump  # interior peaks
+    curves[150] = 0  # ties: the first maximum, as np.argmax
+    peaks, interior = alignment._peaks(curves, axes)
+    for b in range(curves.shape[0]):
+        want, inner = _peak_one(curves[b], axes)
+        np.testing.assert_allclose(peaks[b], want, rtol=0, atol=1e-12)
+        assert interior[b] == inner
+    assert interior[:100].all() and not interior[100:].all()
 
 
 def test_mask_pixels_is_nonzero():

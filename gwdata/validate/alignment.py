@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ..imaging import mask_pixels
+
 BLOCKS = 16
 BOOTSTRAP = 200
 MAX_EDGE_POINTS = 800
@@ -57,18 +59,20 @@ def depth_edges(depth, kind: str, th) -> tuple:
         for axis in (1, 0):
             a = depth[:, :-1] if axis == 1 else depth[:-1, :]
             b = depth[:, 1:] if axis == 1 else depth[1:, :]
-            fa = np.where(a > 0, a, np.inf)
-            fb = np.where(b > 0, b, np.inf)
-            edge = (np.minimum(fa, fb) < np.inf) & (np.maximum(fa, fb) >= step * np.minimum(fa, fb))
-            v, u = np.nonzero(edge)
+            # 0 = unknown: a known/unknown pair is an edge (lo = 0), its near side the known one
+            lo, hi = np.minimum(a, b), np.maximum(a, b)
+            edge = (hi > 0) & (hi >= step * lo)
+            v, u = mask_pixels(edge)
+            near = lo[v, u]
+            near = np.where(near > 0, near, hi[v, u])
             xs.append(u + 0.5 if axis == 1 else u.astype(np.float64))
             ys.append(v.astype(np.float64) if axis == 1 else v + 0.5)
-            zs.append(np.minimum(fa, fb)[v, u].astype(np.float64))
+            zs.append(near.astype(np.float64))
     else:
         # pair each return with its next return to the right on the same scan line: the first valid pixel
         # within ``gap`` columns, in the same row or one row up or down (scan lines cross rows slowly)
         gap = max(3, int(np.ceil(0.02 * W)))
-        v, u = np.nonzero(depth > 0)  # row-major order: sorted by (row, column)
+        v, u = mask_pixels(depth > 0)  # row-major order: sorted by (row, column)
         stride = W + gap + 2
         keys = v.astype(np.int64) * stride + u
         best = np.full(v.size, gap + 1, np.int64)
@@ -222,26 +226,34 @@ class AlignmentAccumulator:
 def _peak(curve, axes):
     """Sub-grid argmax (sx, sy, zoom) of a score grid, parabolic along each axis; and whether it is interior
     (an axis searched at a single value is interior by definition)."""
-    i = np.unravel_index(int(np.argmax(curve)), curve.shape)
-    out, interior = [], True
+    peaks, interior = _peaks(np.asarray(curve)[None], axes)
+    return [float(v) for v in peaks[0]], bool(interior[0])
+
+
+def _peaks(curves, axes):
+    """:func:`_peak` of each of B score grids (B, S, Sy, Z) at once: (peaks (B, 3), interior (B,))."""
+    B = curves.shape[0]
+    flat = curves.reshape(B, -1)
+    i = np.unravel_index(np.argmax(flat, axis=1), curves.shape[1:])  # the first maximum, as np.argmax
+    rows = np.arange(B)
+    out = np.empty((B, 3))
+    interior = np.ones(B, bool)
+    c = flat[rows, np.ravel_multi_index(i, curves.shape[1:])]
     for ax in range(3):
+        vals = np.asarray(axes[ax], dtype=np.float64)
         k = i[ax]
-        vals = axes[ax]
         if len(vals) == 1:
-            out.append(float(vals[0]))
-        elif 0 < k < len(vals) - 1:
-            idx = list(i)
-            idx[ax] = k - 1
-            a = curve[tuple(idx)]
-            idx[ax] = k + 1
-            b = curve[tuple(idx)]
-            c = curve[i]
-            den = a - 2 * c + b
-            off = 0.5 * (a - b) / den if den < 0 else 0.0
-            out.append(vals[k] + float(np.clip(off, -0.5, 0.5)) * (vals[1] - vals[0]))
-        else:
-            interior = False
-            out.append(float(vals[k]))
+            out[:, ax] = vals[0]
+            continue
+        inner = (k > 0) & (k < len(vals) - 1)
+        lo, hi = list(i), list(i)
+        lo[ax], hi[ax] = np.maximum(k - 1, 0), np.minimum(k + 1, len(vals) - 1)
+        a, b = curves[(rows, *lo)], curves[(rows, *hi)]
+        den = a - 2 * c + b
+        with np.errstate(divide="ignore", invalid="ignore"):
+            off = np.where(den < 0, 0.5 * (a - b) / np.where(den < 0, den, -1.0), 0.0)
+        out[:, ax] = vals[k] + np.where(inner, np.clip(off, -0.5, 0.5) * (vals[1] - vals[0]), 0.0)
+        interior &= inner
     return out, interior
 
 
@@ -282,14 +294,17 @@ def estimate(acc: AlignmentAccumulator, th, seed: int = 0) -> AlignmentEstimate:
     nonempty = np.flatnonzero(acc.counts > 0)
     rng = np.random.default_rng(seed)
     draws, tdraws = [], []
-    if nonempty.size >= 4:
-        for _ in range(BOOTSTRAP):
-            w = np.zeros(BLOCKS)
-            np.add.at(w, rng.choice(nonempty, nonempty.size), 1.0)
-            draws.append(_peak(acc.curve(w), axes)[0])
-            tdraws.append(_peak(acc.time_curve(w)[:, None, None], taxes)[0][0])
-    if draws:
-        d = np.array(draws)
+    if nonempty.size >= 4:  # all resamples at once: the same draws as one choice() per resample
+        picks = rng.choice(nonempty, (BOOTSTRAP, nonempty.size))
+        w = np.zeros((BOOTSTRAP, BLOCKS))
+        np.add.at(w, (np.arange(BOOTSTRAP)[:, None], picks), 1.0)
+        n = np.maximum(w @ acc.counts, 1.0)
+        curves = np.tensordot(w, acc.sums, axes=1) / n[:, None, None, None]
+        draws = _peaks(curves, axes)[0]
+        tn = np.maximum(w @ acc.tcounts, 1.0)
+        tdraws = _peaks((np.tensordot(w, acc.tsums, axes=1) / tn[:, None])[:, :, None, None], taxes)[0][:, 0]
+    if len(draws):
+        d = np.asarray(draws)
         lo, hi = np.percentile(d, 2.5, axis=0), np.percentile(d, 97.5, axis=0)
         ci = [(float(lo[k]), float(hi[k])) for k in range(3)]
         if not th.align_estimate_y:
