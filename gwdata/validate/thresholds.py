@@ -55,6 +55,7 @@ class Thresholds:
     warp_min_points: int = 30                # fewer co-visible points in a transition: it counts as all outliers
     warp_edge_ratio: float = 1.05            # dense: bilinear interpolation never crosses a larger depth step
     warp_fit_rel: float = 0.02               # lidar: local plane fits of inverse depth with a larger RMS are refused
+    warp_max_points: int = 1000              # per transition at most this many of frame t-1's points, an even stride
 
     # ---- chain consistency
     chain_translation_m: float = 1e-5        # rel_pose against inv(T_ego_cam_t) inv(T_cur_ego_t) T_cur_ego_t-1 T_ego_cam_t-1
@@ -101,6 +102,7 @@ _DENSE = replace(
     warp_median_max=0.01,
     warp_inlier_min=0.7,
     warp_min_points=200,
+    warp_max_points=20000,                   # the ~10000-pixel grid decides
     align_min_edge_points=500,
     align_min_contrast=1.6,
     align_shift_max_px=0.5,

@@ -10,7 +10,9 @@ ground and walls interpolate exactly:
   (:class:`SparseTarget`), only where the fit is supported and has a small residual (no depth step inside).
 
 The residual of a point is |z_warped - z_t| / z_t. Moving agents and disocclusions are outliers; the figures
-are the median residual and the share of points within ``warp_inlier_rel`` of the depth.
+are the median residual and the share of points within ``warp_inlier_rel`` of the depth, over at most
+``warp_max_points`` points of frame t-1 per transition (a LiDAR frame has a few thousand; the statistics of a
+thousand are as stable, and the planar fits cost per point).
 """
 
 from __future__ import annotations
@@ -117,6 +119,9 @@ def warp_residuals(depth_prev, K_prev, depth_cur, K_cur, rel, kind: str, th, tar
     step = int(np.ceil(np.sqrt(H * W / 10000))) if kind == "dense" else 1
     # dense: a regular grid of about 10000 pixels keeps frames cheap; the median is stable
     v, u = mask_pixels(depth_prev[::step, ::step] > 0)
+    if v.size > th.warp_max_points:  # an even stride over the row-major returns: the statistics are stable
+        keep = np.linspace(0, v.size - 1, th.warp_max_points).astype(np.int64)
+        v, u = v[keep], u[keep]
     v, u = v * step, u * step
     z = depth_prev[v, u].astype(np.float64)
     K = np.asarray(K_prev, dtype=np.float64)
