@@ -398,8 +398,8 @@ class StreamAssembler:
         if cur.agents is None or not self._pose_ok(c):
             return None
         slots = [c] + self._future_slots(c, clipfmt.TRAJECTORY_POSES)
-        ids, category = [], {}
-        for s in slots:
+        ids, category, seen = [], {}, []  # seen: (slot position, that slot's agents)
+        for p, s in enumerate(slots):
             if s is not None and self.frames[s].agents is not None:
                 a = self.frames[s].agents
                 cats = a.categories or ["unknown"] * len(a.track_ids)
@@ -407,20 +407,17 @@ class StreamAssembler:
                     if t not in category:
                         ids.append(t)
                         category[t] = cat
-        col = {t: k for k, t in enumerate(ids)}
-        P1 = len(slots)
-        boxes = np.zeros((P1, len(ids), 7), np.float64)
-        valid = np.zeros((P1, len(ids)), bool)
-        T_cur_world = geometry.invert_se3(cur.T_world_ego)
-        yaw_cur = geometry.yaw_of(cur.T_world_ego, self.header.get("heading", "zyx"))
-        for p, s in enumerate(slots):
-            if s is None or self.frames[s].agents is None:
-                continue
-            a = self.frames[s].agents
-            if len(a.track_ids) == 0:
-                continue
-            b = np.asarray(a.boxes_world, dtype=np.float64).reshape(-1, 7)
-            k = np.array([col[t] for t in a.track_ids])
+                if len(a.track_ids):
+                    seen.append((p, a))
+        boxes = np.zeros((len(slots), len(ids), 7), np.float64)
+        valid = np.zeros((len(slots), len(ids)), bool)
+        if seen:  # every slot's boxes in one transform: per-slot numpy calls cost more than the maths
+            col = {t: k for k, t in enumerate(ids)}
+            b = np.concatenate([np.asarray(a.boxes_world, dtype=np.float64).reshape(-1, 7) for _, a in seen])
+            p = np.concatenate([np.full(len(a.track_ids), pos) for pos, a in seen])
+            k = np.array([col[t] for _, a in seen for t in a.track_ids])
+            T_cur_world = geometry.invert_se3(cur.T_world_ego)
+            yaw_cur = geometry.yaw_of(cur.T_world_ego, self.header.get("heading", "zyx"))
             boxes[p, k, :3] = geometry.transform_points(T_cur_world, b[:, :3])
             boxes[p, k, 3:6] = b[:, 3:6]
             boxes[p, k, 6] = geometry.wrap_angle(b[:, 6] - yaw_cur)

@@ -165,8 +165,13 @@ def is_finite_pose(T) -> bool:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return False
     R = T[:3, :3]
-    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.allclose(T[3], [0, 0, 0, 1])
-                and np.linalg.det(R) > 0)
+    # np.allclose's own tolerances (atol + rtol |b|, rtol 1e-5) written out: allclose costs ~0.1 ms a call
+    return bool(np.all(np.abs(R @ R.T - _EYE3) <= 1e-6 + 1e-5 * _EYE3)
+                and np.all(np.abs(T[3] - _LAST_ROW) <= 1e-8 + 1e-5 * _LAST_ROW) and np.linalg.det(R) > 0)
+
+
+_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def relative_poses(T_world_cam) -> np.ndarray:

@@ -343,3 +343,18 @@ def test_own_npz_reader_equals_np_load_and_falls_back_for_other_npz():
     bad[120] ^= 1  # inside the first member: its CRC no longer matches
     with pytest.raises(zipfile.BadZipFile):
         clipfmt.decode_npz(bytes(bad))
+
+
+def test_finite_pose_check_keeps_allclose_tolerances():
+    rng = np.random.default_rng(9)
+    for k in range(600):
+        q = rng.normal(size=4)
+        T = geometry.make_se3(geometry.quat_wxyz_to_matrix(q / np.linalg.norm(q)), rng.normal(size=3) * 100)
+        i, j = rng.integers(0, 4, 2)
+        T[i, j] += rng.choice([0, 5e-7, 9e-7, 1.2e-6, 5e-6, 1.05e-5, 1.2e-5, 1e-3]) * rng.choice([-1, 1])
+        if k % 7 == 0:
+            T[:3, :3] *= -1  # a reflection
+        R = T[:3, :3]
+        want = bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.allclose(T[3], [0, 0, 0, 1])
+                    and np.linalg.det(R) > 0)
+        assert geometry.is_finite_pose(T) == want
