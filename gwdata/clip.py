@@ -92,7 +92,7 @@ def decode_depth_png(data: bytes) -> np.ndarray:
     q = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if q is None or q.dtype != np.uint16 or q.ndim != 2:
         raise ValueError("depth member is not a 16-bit single-channel PNG")
-    return q.astype(np.float32) / np.float32(DEPTH_SCALE)
+    return np.multiply(q, np.float32(1.0 / DEPTH_SCALE), dtype=np.float32)  # 1/256 is exact: the same as dividing
 
 
 def encode_jpeg(rgb) -> bytes:

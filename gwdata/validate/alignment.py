@@ -41,12 +41,15 @@ def grid(th):
 def gradient_map(image_bgr) -> np.ndarray:
     """Normalised gradient magnitude (H, W) float32 of a BGR uint8 image (OpenCV's order, as the scanner decodes
     it): mean 1 (all zeros for a flat image)."""
-    grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)  # 8-bit in, float out: the same sums, no float copy
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     g = cv2.magnitude(gx, gy)  # no extra blur: a wider basin flattens the peak and biases sub-pixel estimates
     m = float(g.mean())
-    return g / m if m > 1e-6 else np.zeros_like(g)
+    if m <= 1e-6:
+        return np.zeros_like(g)
+    g /= np.float32(m)
+    return g
 
 
 def depth_edges(depth, kind: str, th) -> tuple:

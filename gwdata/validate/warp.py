@@ -67,14 +67,11 @@ class SparseTarget:
 
     def _window_sums(self, pu, pv):
         u0, u1 = np.clip(pu - self.rx, 0, self.W), np.clip(pu + self.rx + 1, 0, self.W)
-        out = np.zeros((pu.size, 10))
-        for dr in range(-self.ry, self.ry + 1):
-            r = pv + dr
-            base = np.clip(r, 0, self.H - 1) * self.W
-            lo = self.before[base + u0]
-            hi = np.where((r >= 0) & (r < self.H), self.before[base + u1], lo)  # rows off the image: empty
-            out += self.prefix[hi] - self.prefix[lo]
-        return out
+        r = pv[None, :] + np.arange(-self.ry, self.ry + 1)[:, None]  # (rows, N): every window row at once
+        base = np.clip(r, 0, self.H - 1) * self.W
+        lo = self.before[base + u0]
+        hi = np.where((r >= 0) & (r < self.H), self.before[base + u1], lo)  # rows off the image: empty
+        return self.prefix[hi].sum(axis=0) - self.prefix[lo].sum(axis=0)
 
     def interpolate(self, u, v):
         """Inverse depth at points (N,) and whether it is usable."""
