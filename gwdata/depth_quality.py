@@ -28,7 +28,7 @@ MAX_SAMPLES = 4096       # dense-map samples used for the share and the median (
 
 @dataclass
 class SampleStats:
-    in_view: int         # source samples in view (of the strided subset)
+    in_view: int         # source samples in view (dense maps: of the strided subset; LiDAR: every point)
     kept: int            # of those, inside the range cut
     median_of: Callable[[], float]  # -> median depth of the samples in view (NaN when none); only for a flagged frame
 
