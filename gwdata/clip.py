@@ -147,7 +147,9 @@ def encode_npz(arrays: dict) -> bytes:
     """
     local, central, pos = [], [], 0
     for name, arr in arrays.items():
-        arr = np.ascontiguousarray(arr)
+        arr = np.asarray(arr)
+        if not arr.flags.c_contiguous:  # not np.ascontiguousarray alone: it turns a 0-d array into shape (1,)
+            arr = np.ascontiguousarray(arr)
         if arr.dtype.hasobject:
             raise TypeError(f"{name}: object arrays would need pickles")
         data = _npy_bytes(arr)

@@ -325,7 +325,8 @@ def test_own_npz_reader_equals_np_load_and_falls_back_for_other_npz():
     import zipfile
     arrays = {"rel_pose": np.random.default_rng(1).random((8, 4, 4)), "valid": np.array([True, False, True]),
               "track_ids": np.array(["a", "bcd"]), "boxes": np.zeros((0, 7), np.float32),
-              "count": np.arange(12, dtype=np.int64).reshape(3, 4)}
+              "count": np.arange(12, dtype=np.int64).reshape(3, 4), "scalar": np.float32(2.5).reshape(()),
+              "strided": np.arange(20.0).reshape(4, 5)[:, ::2]}
     data = clipfmt.encode_npz(arrays)
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         want = {k: z[k] for k in z.files}
@@ -333,6 +334,7 @@ def test_own_npz_reader_equals_np_load_and_falls_back_for_other_npz():
     assert list(got) == list(want)
     for k in want:
         assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape and np.array_equal(got[k], want[k])
+        assert got[k].shape == np.shape(arrays[k]) and np.array_equal(got[k], arrays[k])  # the round trip itself
         assert got[k].flags.writeable and got[k].flags.owndata
     buf = io.BytesIO()
     np.savez(buf, **arrays)  # zipfile's layout (zip64 extras): read by np.load
