@@ -193,17 +193,15 @@ def official_splits() -> dict:
 
 
 def _list_value(node, env: dict) -> list:
-    """The value of a list expression of splits.py: a literal, a name bound earlier, a + b, or list/set/sorted
-    of one of those. Anything else is a ValueError."""
+    """The members of a list expression of splits.py (a literal, a name bound earlier, a + b, or list/set/sorted
+    of one of those), in no particular order. Anything else is a ValueError."""
     if isinstance(node, ast.Name):
         return list(env[node.id])
     if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add):
         return _list_value(node.left, env) + _list_value(node.right, env)
     if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("list", "set", "sorted") \
             and len(node.args) == 1 and not node.keywords:
-        inner = _list_value(node.args[0], env)
-        return sorted(set(inner)) if node.func.id == "sorted" else list(dict.fromkeys(inner)) \
-            if node.func.id == "set" else inner
+        return _list_value(node.args[0], env)  # order and repeats do not matter: the splits become sets
     value = ast.literal_eval(node)
     if not isinstance(value, (list, tuple)):
         raise ValueError("not a list")
