@@ -216,7 +216,6 @@ class ChunkScanner:
 
     def _warp_clip(self, clip, frames, key):
         th = self.th
-        meta = clip["meta"]
         rel, K = clip["rel_pose"], clip["intrinsics"]
         medians, shares = [], []
         for t in range(1, len(frames)):
