@@ -48,17 +48,16 @@ def check_clip(clip: dict, th, checks: dict):
     if meta["available"]["trajectory"] and n_fut and abs(m - round(m)) < 1e-6 and round(m) >= 1:
         m = int(round(m))
         traj = clip["trajectory"].astype(np.float64)
-        dp, dh = [], []
-        for k in range(1, n_fut + 1):
-            j = k * m - 1
-            if j >= len(traj) or not ok[c + k]:
-                continue
-            T = Tc[c + k]
-            dp.append(float(np.hypot(T[0, 3] - traj[j, 0], T[1, 3] - traj[j, 1])))
-            dh.append(min(abs(float(geometry.wrap_angle(geometry.yaw_of(T, conv) - traj[j, 2])))
-                          for conv in geometry.HEADING_CONVENTIONS))
-        if dp:
-            e, h = max(dp), max(dh)
+        k = np.arange(1, n_fut + 1)
+        j = k * m - 1
+        k, j = k[j < len(traj)], j[j < len(traj)]
+        k, j = k[ok[c + k]], j[ok[c + k]]
+        T = Tc[c + k]
+        dp = np.hypot(T[:, 0, 3] - traj[j, 0], T[:, 1, 3] - traj[j, 1])
+        dh = np.min([np.abs(geometry.wrap_angle(geometry.yaw_of(T, conv) - traj[j, 2]))
+                     for conv in geometry.HEADING_CONVENTIONS], axis=0) if k.size else dp
+        if dp.size:
+            e, h = float(dp.max()), float(dh.max())
             st = status_of(e, th.trajectory_position_m, "max", th.near_threshold)
             if h > th.trajectory_heading_rad:
                 st = FAIL
@@ -83,28 +82,26 @@ def check_clip(clip: dict, th, checks: dict):
     # heading against the direction of travel
     errs, kappas, reasons = [], [], []
     status = PASS
-    for a in range(F - 1):
-        b = a + 1
-        if not (ok[a] and ok[b]):
-            continue
-        Ra = Tc[a, :3, :3]
-        d = Ra.T @ (Tc[b, :3, 3] - Tc[a, :3, 3])
-        L = float(np.hypot(d[0], d[1]))
-        if L < th.heading_min_chord_m:
-            continue
-        dpsi = float(geometry.yaw_of(geometry.make_se3(Ra.T @ Tc[b, :3, :3], np.zeros(3))))
-        err = float(geometry.wrap_angle(np.arctan2(d[1], d[0]) - dpsi / 2))
-        if abs(d[2]) / L > th.slope_max:
+    a = np.flatnonzero(ok[:-1] & ok[1:])
+    Ra = Tc[a, :3, :3]
+    RaT = np.swapaxes(Ra, 1, 2)
+    d = np.einsum("nij,nj->ni", RaT, Tc[a + 1, :3, 3] - Tc[a, :3, 3])  # chord in frame a's ego axes
+    chord = np.hypot(d[:, 0], d[:, 1])
+    dpsi = geometry.yaw_of(geometry.make_se3(RaT @ Tc[a + 1, :3, :3], np.zeros(3)))
+    err_all = geometry.wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - dpsi / 2)
+    for n in np.flatnonzero(chord >= th.heading_min_chord_m):
+        L, err, climb = float(chord[n]), float(err_all[n]), abs(float(d[n, 2]))
+        if climb / L > th.slope_max:
             status = FAIL
-            reasons.append(f"frames {a}->{b}: chord climbs {abs(d[2]) / L:.0%} in the ego frame (z not up?)")
+            reasons.append(f"frames {a[n]}->{a[n] + 1}: chord climbs {climb / L:.0%} in the ego frame (z not up?)")
         if abs(err) > np.pi / 2:
             if status == PASS:
                 status = WARN
-            reasons.append(f"frames {a}->{b}: travel is backwards ({np.degrees(err):.0f} deg): reversing, or a "
-                           "flipped heading")
+            reasons.append(f"frames {a[n]}->{a[n] + 1}: travel is backwards ({np.degrees(err):.0f} deg): "
+                           "reversing, or a flipped heading")
             continue
         errs.append(err)
-        kappas.append(dpsi / L)
+        kappas.append(float(dpsi[n]) / L)
     if errs:
         e, k = np.array(errs), np.array(kappas)
         den = float(np.sum(k * k))

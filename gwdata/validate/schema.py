@@ -69,7 +69,9 @@ def _rot_dev(T) -> float:
         return 0.0
     R = T[:, :3, :3]
     orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max()
-    det = np.abs(np.linalg.det(R) - 1).max()
+    a, b, c = R[:, 0], R[:, 1], R[:, 2]  # det by the triple product: np.linalg.det costs a LAPACK call per block
+    det = np.abs(a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1]) - a[:, 1] * (b[:, 0] * c[:, 2] - b[:, 2] * c[:, 0])
+                 + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]) - 1).max()
     row = np.abs(T[:, 3] - np.array([0, 0, 0, 1.0])).max()
     return float(max(orth, det, row))
 
@@ -151,7 +153,7 @@ def check_clip(clip: dict, checks: dict, th) -> bool:
         checks["schema.availability"].add(key, PASS)
 
     blocks = [clip["T_ego_cam"], clip["rel_pose"][rel_ok & finite_rel], clip["T_cur_ego"][cur_ok & finite_cur]]
-    dev = max(_rot_dev(b) for b in blocks)
+    dev = _rot_dev(np.concatenate(blocks))
     q = clip["pose_enc"][finite_enc, 3:7].astype(np.float64)
     qdev = float(np.abs(np.linalg.norm(q, axis=1) - 1).max()) if q.size else 0.0
     neg_w = bool(np.any(q[:, 3] < 0)) if q.size else False
