@@ -123,6 +123,15 @@ def decode_jpeg_bgr(data: bytes) -> np.ndarray:
     return bgr
 
 
+def decode_jpeg_grey(data: bytes) -> np.ndarray:
+    """JPEG bytes -> (H, W) uint8 grey: libjpeg's luma channel, within a grey level of BGR2GRAY of the colour
+    decode, in half its time (no chroma upsampling or colour conversion)."""
+    grey = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if grey is None:
+        raise ValueError("image member is not a decodable JPEG")
+    return grey
+
+
 _NPY_HEADERS = {}
 _DOS_DATE = (0 << 9) | (1 << 5) | 1  # 1980-01-01, the zip epoch: fixed so identical arrays give identical bytes
 

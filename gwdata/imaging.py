@@ -279,3 +279,32 @@ def mask_pixels(mask) -> tuple:
     """
     m = np.asarray(mask)
     return np.divmod(np.flatnonzero(m), m.shape[1])
+
+
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # frame headers; C4, C8, CC are DHT, JPG, DAC
+
+
+def jpeg_shape(data: bytes):
+    """(H, W, components) from a JPEG's frame header (SOFn), without decoding; None when there is none."""
+    n = len(data)
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            i += 2
+            continue
+        if marker in _SOF:
+            if i + 10 > n:
+                return None
+            return (int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big"), data[i + 9])
+        if marker == 0xDA:  # scan data before any frame header
+            return None
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    return None

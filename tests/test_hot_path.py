@@ -320,6 +320,23 @@ def test_jpeg_decoders_pair_with_the_encoders_in_each_channel_order():
     assert np.mean(np.abs(back.astype(int) - rgb)) < 3
 
 
+def test_grey_jpeg_decode_and_header_shape_serve_the_validator():
+    bgr = _scene_image(126, 224, seed=3)
+    data = clipfmt.encode_jpeg_bgr(bgr)
+    grey = clipfmt.decode_jpeg_grey(data)
+    want = cv2.cvtColor(clipfmt.decode_jpeg_bgr(data), cv2.COLOR_BGR2GRAY).astype(int)
+    assert grey.shape == (126, 224) and np.abs(grey.astype(int) - want).max() <= 1
+    assert imaging.jpeg_shape(data) == (126, 224, 3)
+    ok, progressive = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    assert imaging.jpeg_shape(progressive.tobytes()) == (126, 224, 3)
+    ok, one = cv2.imencode(".jpg", bgr[..., 0])
+    assert imaging.jpeg_shape(one.tobytes()) == (126, 224, 1)
+    assert imaging.jpeg_shape(b"\x89PNG\r\n\x1a\n") is None
+    assert imaging.jpeg_shape(data[:20]) is None  # truncated before the frame header
+    with pytest.raises(ValueError):
+        clipfmt.decode_jpeg_grey(b"not a jpeg")
+
+
 def test_own_npz_reader_equals_np_load_and_falls_back_for_other_npz():
     import io
     import zipfile

@@ -89,3 +89,17 @@ def test_mask_pixels_is_nonzero():
     for m in (rng.random((29, 51)) < 0.1, np.zeros((4, 5), bool), (rng.random((60, 80)) < 0.5)[::3, ::2]):
         got, want = imaging.mask_pixels(m), np.nonzero(m)
         assert all(g.dtype == np.int64 and np.array_equal(g, w) for g, w in zip(got, want))
+
+
+def test_frame_schema_reads_the_channel_count_from_the_jpeg_header():
+    from gwdata.validate import schema
+    from gwdata.validate.catalog import new_checks
+
+    grey = np.full((20, 30), 7, np.uint8)
+    for shape, want in (((20, 30, 3), "pass"), ((20, 30, 1), "fail"), ((20, 31, 3), "fail")):
+        checks = new_checks(thresholds_for("lidar"))
+        ok = schema.check_frame("f", grey, None, True, True, (20, 30), checks, image_shape=shape)
+        assert checks["schema.layout"].status == want and ok == (want == "pass")
+    checks = new_checks(thresholds_for("lidar"))
+    schema.check_frame("f", grey, None, False, True, (20, 30), checks, image_shape=(20, 30, 3))
+    assert checks["schema.layout"].status == "fail"  # flagged unavailable but not black

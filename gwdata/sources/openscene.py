@@ -46,6 +46,7 @@ import yaml
 
 from .. import geometry
 from ..errors import BadInput, GwdataError
+from ..imaging import jpeg_shape
 from ..paths import inside
 from . import pcd, safe_pickle
 from .base import (AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo, known_cameras,
@@ -177,26 +178,8 @@ def jpeg_size(path) -> Optional[tuple]:
             data = f.read(1 << 16)
     except OSError:
         return None
-    if data[:2] != b"\xff\xd8":
-        return None
-    i = 2
-    while i + 9 < len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        seg_len = int.from_bytes(data[i + 2:i + 4], "big")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            h = int.from_bytes(data[i + 5:i + 7], "big")
-            w = int.from_bytes(data[i + 7:i + 9], "big")
-            return (h, w) if h > 0 and w > 0 else None
-        i += 2 + seg_len
-    return None
+    shape = jpeg_shape(data)
+    return shape[:2] if shape is not None and shape[0] > 0 and shape[1] > 0 else None
 
 
 def parse_cameras(value) -> list:

@@ -38,10 +38,11 @@ def grid(th):
     return s, (s if th.align_estimate_y else np.zeros(1)), z
 
 
-def gradient_map(image_bgr) -> np.ndarray:
-    """Normalised gradient magnitude (H, W) float32 of a BGR uint8 image (OpenCV's order, as the scanner decodes
-    it): mean 1 (all zeros for a flat image)."""
-    grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)  # 8-bit in, float out: the same sums, no float copy
+def gradient_map(image) -> np.ndarray:
+    """Normalised gradient magnitude (H, W) float32 of a uint8 image, grey (H, W) or BGR (H, W, 3) (OpenCV's
+    order): mean 1 (all zeros for a flat image)."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    # 8-bit in, float out: the same sums, no float copy
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     g = cv2.magnitude(gx, gy)  # no extra blur: a wider basin flattens the peak and biases sub-pixel estimates
@@ -134,9 +135,9 @@ def _sample(G, mx, my, n):
     return vals.reshape(mx.shape).sum(-1).astype(np.float64)
 
 
-def frame_scores(image_bgr, depth, K, kind: str, th, motion=None) -> tuple:
-    """Scores of one frame (BGR uint8 image, depth (H, W)): (summed scores over the shift/zoom grid (S, Sy, Z),
-    summed scores over the time-offset grid (D,) or zeros, number of edge points).
+def frame_scores(image, depth, K, kind: str, th, motion=None) -> tuple:
+    """Scores of one frame (uint8 image, grey or BGR; depth (H, W)): (summed scores over the shift/zoom grid
+    (S, Sy, Z), summed scores over the time-offset grid (D,) or zeros, number of edge points).
 
     ``motion`` = (M (4, 4), dt): the camera's motion T_later<-earlier over dt seconds around this frame (from
     rel_pose), which turns a time offset d between depth and image into a rigid correction of the depth points:
@@ -153,7 +154,7 @@ def frame_scores(image_bgr, depth, K, kind: str, th, motion=None) -> tuple:
     n = x.size
     if n == 0:
         return np.zeros((S, Sy, Z)), np.zeros(len(times)), 0
-    G = gradient_map(image_bgr)
+    G = gradient_map(image)
     K = np.asarray(K, dtype=np.float64)
     cx, cy = K[0, 2], K[1, 2]
     zx = cx + (1 + zooms[:, None]) * (x[None] - cx)        # (Z, N)

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from .. import clip as clipfmt
+from .. import imaging
 from ..dataset import open_dataset
 from ..errors import GwdataError
 from ..shards import RangeReader
@@ -137,17 +138,19 @@ class ChunkScanner:
 
     # ------------------------------------------------------------------ frames (decoded once)
     def _frame(self, meta, i: int, members: dict):
-        """(BGR image or None, depth or None, first time seen, frame key) of clip frame i (the checks need no RGB)."""
+        """(grey image or None, (H, W, components) of its JPEG header or None, depth or None, first time seen,
+        frame key) of clip frame i (the checks need no colour: libjpeg decodes grey in half the time)."""
         key = (meta.get("segment"), int(meta.get("segment_start", 0)) + i, meta["frame_tokens"][i])
         hit = self._frames.get(key)
         if hit is not None:
-            return hit[0], hit[1], False, key
+            return hit[0], hit[1], hit[2], False, key
         jpg = members.get(clipfmt.image_member(i))
         png = members.get(clipfmt.depth_member(i))
-        image = clipfmt.decode_jpeg_bgr(jpg) if jpg is not None else None
+        grey = clipfmt.decode_jpeg_grey(jpg) if jpg is not None else None
+        shape = imaging.jpeg_shape(jpg) if jpg is not None else None
         depth = clipfmt.decode_depth_png(png) if png is not None else None
-        self._frames.put(key, (image, depth))
-        return image, depth, True, key
+        self._frames.put(key, (grey, shape, depth))
+        return grey, shape, depth, True, key
 
     def scan(self, indices, rows):
         for i, row in zip(indices, rows):
@@ -190,12 +193,13 @@ class ChunkScanner:
         av = meta["available"]
         key = meta["key"]
         stream_key = f"{meta['scene']}/{meta['camera']}"
-        for k, (image, depth, new, fkey) in enumerate(frames):
+        for k, (image, shape, depth, new, fkey) in enumerate(frames):
             if not new:
                 continue
             item = f"{stream_key}/{meta['frame_tokens'][k]}"
             r.frames += 1
-            if not schema.check_frame(item, image, depth, av["image"][k], av["depth"][k], hw, checks):
+            if not schema.check_frame(item, image, depth, av["image"][k], av["depth"][k], hw, checks,
+                                      image_shape=shape):
                 continue
             if depth is not None:
                 values.check_depth(item, depth, th, checks, r.depth_hist)
@@ -219,10 +223,10 @@ class ChunkScanner:
         rel, K = clip["rel_pose"], clip["intrinsics"]
         medians, shares = [], []
         for t in range(1, len(frames)):
-            d0, d1 = frames[t - 1][1], frames[t][1]
+            d0, d1 = frames[t - 1][2], frames[t][2]
             if d0 is None or d1 is None or not np.isfinite(rel[t]).all():
                 continue
-            wkey = (frames[t - 1][3], frames[t][3], rel[t].tobytes(), K[t - 1].tobytes(), K[t].tobytes())
+            wkey = (frames[t - 1][4], frames[t][4], rel[t].tobytes(), K[t - 1].tobytes(), K[t].tobytes())
             res = self._warps.get(wkey)
             if res is None:
                 resid = warp.warp_residuals(d0, K[t - 1], d1, K[t], rel[t], self.kind, th)

@@ -163,13 +163,18 @@ def check_clip(clip: dict, checks: dict, th) -> bool:
     return True
 
 
-def check_frame(item: str, image, depth, image_available: bool, depth_available: bool, hw, checks: dict):
-    """Schema of one stored frame: dtypes and shapes, zeros where unavailable, finite non-negative depth."""
+def check_frame(item: str, image, depth, image_available: bool, depth_available: bool, hw, checks: dict,
+                image_shape=None):
+    """Schema of one stored frame: dtypes and shapes, zeros where unavailable, finite non-negative depth.
+
+    ``image``: the decoded (H, W, 3) uint8 image, or its grey decode (H, W) with ``image_shape`` the
+    (H, W, components) of the JPEG's frame header (the checks need no colour)."""
     H, W = hw
     bad = []
     if image is not None:
-        if image.dtype != np.uint8 or image.shape != (H, W, 3):
-            bad.append(f"image {image.dtype} {image.shape}, expected uint8 {(H, W, 3)}")
+        shape = image.shape if image_shape is None else tuple(image_shape)
+        if image.dtype != np.uint8 or shape != (H, W, 3) or image.shape[:2] != (H, W):
+            bad.append(f"image {image.dtype} {shape}, expected uint8 {(H, W, 3)}")
         elif not image_available and image.any():
             bad.append("image flagged unavailable but not zero")
     if depth is not None:
