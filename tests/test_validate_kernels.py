@@ -1,30 +1,120 @@
-"""The validator's numerical kernels against plain computations: the sparse-depth window sums, the dense
-depth-edge rule, the vectorised sub-grid peaks of the bootstrap, and the fast 2-D nonzero."""
+"""The validator's numerical kernels against plain computations: the sparse-depth returns, windows and
+planar fits, the sparse and dense depth-edge rules, the vectorised sub-grid peaks of the bootstrap, and the fast 2-D nonzero."""
 
 import numpy as np
 import pytest
 
 from gwdata import imaging
 from gwdata.validate import alignment, warp
+from gwdata.validate.sparse import SparseDepth
 from gwdata.validate.thresholds import thresholds_for
 
 
-def test_sparse_window_sums_equal_a_loop_over_the_window():
+def _sparse_depth(rng, H=60, W=90, share=0.08):
+    return np.where(rng.random((H, W)) < share, rng.uniform(2, 60, (H, W)), 0).astype(np.float32)
+
+
+def test_sparse_depth_lists_the_returns_and_counts_them_ahead_of_each_pixel():
+    rng = np.random.default_rng(3)
+    depth = _sparse_depth(rng)
+    sp = SparseDepth(depth)
+    v, u = np.nonzero(depth > 0)
+    np.testing.assert_array_equal(sp.v, v)
+    np.testing.assert_array_equal(sp.u, u)
+    np.testing.assert_array_equal(sp.z, depth[v, u])
+    H, W = depth.shape
+    flat = (depth > 0).reshape(-1)
+    for r, c in ((0, 0), (5, 17), (H - 1, W - 1), (H - 1, W), (30, W)):
+        assert sp.before[r * W + c] == flat[: r * W + c].sum()
+    assert sp.first_at_or_after(np.array([H - 1]), np.array([W]))[0] == sp.size
+
+
+def test_sparse_windows_hold_exactly_the_returns_inside():
     rng = np.random.default_rng(0)
     H, W = 60, 90
-    depth = np.where(rng.random((H, W)) < 0.08, rng.uniform(2, 60, (H, W)), 0).astype(np.float32)
+    depth = _sparse_depth(rng, H, W)
     t = warp.SparseTarget(depth, 0.02)
     pu = np.r_[rng.integers(0, W, 200), 0, W - 1, 0, W - 1]
     pv = np.r_[rng.integers(0, H, 200), 0, H - 1, H - 1, 0]  # windows cut by every border
-    got = t._window_sums(pu, pv)
+    idx, n = t._windows(pu, pv)
+    assert idx.size == n.sum()
+    got = np.split(idx, np.cumsum(n)[:-1])
     for k in range(pu.size):
-        want = np.zeros(10)
-        for v in range(max(pv[k] - t.ry, 0), min(pv[k] + t.ry, H - 1) + 1):
-            for u in range(max(pu[k] - t.rx, 0), min(pu[k] + t.rx, W - 1) + 1):
-                if depth[v, u] > 0:
-                    i, uc, vc = 1.0 / float(depth[v, u]), u - W / 2.0, v - H / 2.0
-                    want += [1, uc, vc, uc * uc, uc * vc, vc * vc, i, i * uc, i * vc, i * i]
-        np.testing.assert_allclose(got[k], want, rtol=1e-9, atol=1e-9)
+        want = [(v, u) for v in range(max(pv[k] - t.ry, 0), min(pv[k] + t.ry, H - 1) + 1)
+                for u in range(max(pu[k] - t.rx, 0), min(pu[k] + t.rx, W - 1) + 1) if depth[v, u] > 0]
+        assert list(zip(t.sparse.v[got[k]], t.sparse.u[got[k]])) == want
+
+
+def _plain_fit(depth, u, v, rx, ry, fit_rel):
+    """The planar fit of inverse depth at one query, by lstsq over the window's returns, with the refusals."""
+    H, W = depth.shape
+    pu, pv = int(np.clip(np.rint(u), 0, W - 1)), int(np.clip(np.rint(v), 0, H - 1))
+    pts = [(x, y, 1.0 / float(depth[y, x])) for y in range(max(pv - ry, 0), min(pv + ry, H - 1) + 1)
+           for x in range(max(pu - rx, 0), min(pu + rx, W - 1) + 1) if depth[y, x] > 0]
+    if len(pts) < warp.SparseTarget.MIN_SUPPORT:
+        return None
+    p = np.array(pts)
+    centred = p[:, :2] - p[:, :2].mean(0)
+    if np.linalg.eigvalsh(centred.T @ centred / len(p))[0] < 0.5:
+        return None
+    A = np.c_[np.ones(len(p)), p[:, 0] - u, p[:, 1] - v]
+    beta = np.linalg.lstsq(A, p[:, 2], rcond=None)[0]
+    rms = np.sqrt(np.mean((A @ beta - p[:, 2]) ** 2))
+    if beta[0] <= 0 or rms > fit_rel * beta[0]:
+        return None
+    return beta[0]
+
+
+def test_sparse_fits_equal_a_plain_least_squares_fit():
+    rng = np.random.default_rng(4)
+    H, W = 60, 90
+    vv, uu = np.mgrid[0:H, 0:W]
+    plane = 1.0 / (0.05 + 0.001 * uu + 0.002 * vv)  # inverse depth affine in the image: fits are exact
+    depth = np.where(rng.random((H, W)) < 0.35, plane, 0).astype(np.float32)
+    depth[:, 60:] = _sparse_depth(rng, H, 30, 0.35)  # noisy depth on the right: refused fits
+    depth[20:23, :] = 0
+    depth[40, :] = np.where(np.arange(W) % 2 == 0, 10, 0)  # one scan line: not spanning
+    t = warp.SparseTarget(depth, 0.02)
+    u, v = rng.uniform(0, W - 1, 300), rng.uniform(0, H - 1, 300)
+    got, ok = t.interpolate(u, v)
+    refused = 0
+    for k in range(u.size):
+        want = _plain_fit(depth, u[k], v[k], t.rx, t.ry, 0.02)
+        if want is None:
+            refused += 1
+            assert not ok[k] and got[k] == 0, k
+        else:
+            assert ok[k], k
+            assert got[k] == pytest.approx(want, rel=1e-9)
+    assert 30 < refused < 270
+    exact = ok & (u < 55)
+    assert exact.sum() > 30
+    np.testing.assert_allclose(got[exact], 0.05 + 0.001 * u[exact] + 0.002 * v[exact], rtol=1e-5)
+
+
+def test_sparse_depth_edges_pair_each_return_with_the_next_on_its_scan_line():
+    rng = np.random.default_rng(5)
+    th = thresholds_for("lidar")
+    depth = _sparse_depth(rng, 40, 120, 0.15)
+    H, W = depth.shape
+    gap = max(3, int(np.ceil(0.02 * W)))
+    want = []
+    for v, u in zip(*np.nonzero(depth > 0)):
+        best = None
+        for dy in (0, -1, 1):  # the nearest to the right within gap columns; the same row wins ties
+            if 0 <= v + dy < H:
+                nxt = [x for x in range(u + 1, min(u + gap + 1, W)) if depth[v + dy, x] > 0]
+                if nxt and (best is None or nxt[0] - u < best[0]):
+                    best = (nxt[0] - u, dy)
+        if best is not None:
+            za, zb = float(depth[v, u]), float(depth[v + best[1], u + best[0]])
+            if max(za, zb) >= np.float32(1 + th.align_depth_step) * min(za, zb):
+                want.append((u + 0.5 * best[0], v + 0.5 * best[1], min(za, zb)))
+    x, y, z = alignment.depth_edges(depth, "lidar", th)
+    assert 30 < len(want) < alignment.MAX_EDGE_POINTS
+    np.testing.assert_array_equal(np.stack([x, y, z], 1), np.array(want))
+    again = alignment.depth_edges(depth, "lidar", th, SparseDepth(depth))
+    np.testing.assert_array_equal(np.stack(again, 1), np.array(want))
 
 
 def test_dense_depth_edges_follow_the_rule():

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from ..imaging import mask_pixels
+from .sparse import SparseDepth
 
 BLOCKS = 16
 BOOTSTRAP = 200
@@ -53,9 +54,9 @@ def gradient_map(image) -> np.ndarray:
     return g
 
 
-def depth_edges(depth, kind: str, th) -> tuple:
+def depth_edges(depth, kind: str, th, sparse=None) -> tuple:
     """Depth-edge points (x (N,), y (N,)) float64 in pixels of a depth map (H, W), 0 = unknown, and the depth of
-    their near side z (N,)."""
+    their near side z (N,). ``sparse``: the map's :class:`SparseDepth` where already found (lidar)."""
     H, W = depth.shape
     step = 1 + th.align_depth_step
     xs, ys, zs = [], [], []
@@ -76,24 +77,24 @@ def depth_edges(depth, kind: str, th) -> tuple:
         # pair each return with its next return to the right on the same scan line: the first valid pixel
         # within ``gap`` columns, in the same row or one row up or down (scan lines cross rows slowly)
         gap = max(3, int(np.ceil(0.02 * W)))
-        v, u = mask_pixels(depth > 0)  # row-major order: sorted by (row, column)
-        stride = W + gap + 2
-        keys = v.astype(np.int64) * stride + u
+        sp = sparse if sparse is not None else SparseDepth(depth)
+        v, u, zr = sp.v, sp.u, sp.z
         best = np.full(v.size, gap + 1, np.int64)
         pick = np.full(v.size, -1, np.int64)
         dy_of = np.zeros(v.size, np.int64)
         for dy in (0, -1, 1):  # the same row first: ties keep it
-            want = (v.astype(np.int64) + dy) * stride + u + 1
-            j = np.searchsorted(keys, want)
-            ok = j < keys.size
+            row = v + dy
+            ok = (row >= 0) & (row < H)
+            j = sp.first_at_or_after(np.where(ok, row, 0), u + 1)  # u + 1 = W: the row's end
+            ok &= j < v.size
             jj = np.where(ok, j, 0)
-            dx = keys[jj] - (v.astype(np.int64) + dy) * stride - u
-            ok &= (v[jj] == v + dy) & (dx >= 1) & (dx < best)
+            dx = u[jj] - u
+            ok &= (v[jj] == row) & (dx < best)
             best = np.where(ok, dx, best)
             pick = np.where(ok, jj, pick)
             dy_of = np.where(ok, dy, dy_of)
         found = pick >= 0
-        za, zb = depth[v[found], u[found]], depth[v[pick[found]], u[pick[found]]]
+        za, zb = zr[found], zr[pick[found]]
         dxq, dyq = best[found], dy_of[found]
         v, u = v[found], u[found]
         edge = np.maximum(za, zb) >= step * np.minimum(za, zb)
@@ -135,9 +136,10 @@ def _sample(G, mx, my, n):
     return vals.reshape(mx.shape).sum(-1).astype(np.float64)
 
 
-def frame_scores(image, depth, K, kind: str, th, motion=None) -> tuple:
-    """Scores of one frame (uint8 image, grey or BGR; depth (H, W)): (summed scores over the shift/zoom grid
-    (S, Sy, Z), summed scores over the time-offset grid (D,) or zeros, number of edge points).
+def frame_scores(image, depth, K, kind: str, th, motion=None, sparse=None) -> tuple:
+    """Scores of one frame (uint8 image, grey or BGR; depth (H, W), with its :class:`SparseDepth` where already
+    found): (summed scores over the shift/zoom grid (S, Sy, Z), summed scores over the time-offset grid (D,) or
+    zeros, number of edge points).
 
     ``motion`` = (M (4, 4), dt): the camera's motion T_later<-earlier over dt seconds around this frame (from
     rel_pose), which turns a time offset d between depth and image into a rigid correction of the depth points:
@@ -146,7 +148,7 @@ def frame_scores(image, depth, K, kind: str, th, motion=None) -> tuple:
     shifts, yshifts, zooms = grid(th)
     times = time_grid(th)
     H, W = depth.shape
-    x, y, z = depth_edges(depth, kind, th)
+    x, y, z = depth_edges(depth, kind, th, sparse)
     margin = shifts.max() + np.abs(zooms).max() * max(W, H) / 2 + 1
     keep = (x >= margin) & (x <= W - 1 - margin) & (y >= margin) & (y <= H - 1 - margin)
     x, y, z = x[keep], y[keep], z[keep]

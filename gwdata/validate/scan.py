@@ -15,6 +15,7 @@ import zipfile
 import zlib
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -27,6 +28,7 @@ from ..shards import RangeReader
 from . import alignment, chain, integrity, schema, values, warp
 from .catalog import new_checks
 from .findings import FAIL, PASS, Histogram, status_of
+from .sparse import SparseDepth
 from .thresholds import thresholds_for
 
 SMALL_FIELDS = ("meta", "intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory",
@@ -75,6 +77,15 @@ class _LRU(OrderedDict):
         self.move_to_end(k)
         while len(self) > self.cap:
             self.popitem(last=False)
+
+
+class _Frame(NamedTuple):
+    grey: np.ndarray            # (H, W) uint8, or None
+    image_shape: tuple          # (H, W, components) of the JPEG header, or None
+    depth: np.ndarray           # (H, W) float32 metres, or None
+    sparse: SparseDepth         # the returns of a sparse depth map, or None
+    new: bool                   # first time seen (its per-frame checks run now)
+    key: tuple                  # (segment, segment frame, token)
 
 
 _FRAME_MEMBER = re.compile(r"^f(\d+)(\..+)$")
@@ -137,20 +148,21 @@ class ChunkScanner:
         return None if problems else members
 
     # ------------------------------------------------------------------ frames (decoded once)
-    def _frame(self, meta, i: int, members: dict):
-        """(grey image or None, (H, W, components) of its JPEG header or None, depth or None, first time seen,
-        frame key) of clip frame i (the checks need no colour: libjpeg decodes grey in half the time)."""
+    def _frame(self, meta, i: int, members: dict) -> "_Frame":
+        """Clip frame i, decoded (or found in the cache): grey image (the checks need no colour), depth and,
+        for sparse depth, its returns."""
         key = (meta.get("segment"), int(meta.get("segment_start", 0)) + i, meta["frame_tokens"][i])
         hit = self._frames.get(key)
         if hit is not None:
-            return hit[0], hit[1], hit[2], False, key
+            return hit._replace(new=False)
         jpg = members.get(clipfmt.image_member(i))
         png = members.get(clipfmt.depth_member(i))
         grey = clipfmt.decode_jpeg_grey(jpg) if jpg is not None else None
-        shape = imaging.jpeg_shape(jpg) if jpg is not None else None
         depth = clipfmt.decode_depth_png(png) if png is not None else None
-        self._frames.put(key, (grey, shape, depth))
-        return grey, shape, depth, True, key
+        sp = SparseDepth(depth) if depth is not None and self.kind != "dense" else None
+        f = _Frame(grey, imaging.jpeg_shape(jpg) if jpg is not None else None, depth, sp, True, key)
+        self._frames.put(key, f)
+        return f
 
     def scan(self, indices, rows):
         for i, row in zip(indices, rows):
@@ -193,22 +205,23 @@ class ChunkScanner:
         av = meta["available"]
         key = meta["key"]
         stream_key = f"{meta['scene']}/{meta['camera']}"
-        for k, (image, shape, depth, new, fkey) in enumerate(frames):
-            if not new:
+        for k, f in enumerate(frames):
+            if not f.new:
                 continue
+            image, depth = f.grey, f.depth
             item = f"{stream_key}/{meta['frame_tokens'][k]}"
             r.frames += 1
             if not schema.check_frame(item, image, depth, av["image"][k], av["depth"][k], hw, checks,
-                                      image_shape=shape):
+                                      image_shape=f.image_shape):
                 continue
             if depth is not None:
-                values.check_depth(item, depth, th, checks, r.depth_hist)
+                values.check_depth(item, depth, th, checks, r.depth_hist, sparse=f.sparse)
             tok = meta["frame_tokens"][k]
             if image is not None and depth is not None and \
                     (th.align_frame_share <= 1 or zlib.crc32(str(tok).encode()) % th.align_frame_share == 0):
                 motion = _motion(clip, k)
                 scores, tscores, n = alignment.frame_scores(image, depth, clip["intrinsics"][k], self.kind, th,
-                                                            motion)
+                                                            motion, sparse=f.sparse)
                 acc = r.align.get(stream_key)
                 if acc is None:
                     acc = r.align[stream_key] = alignment.AlignmentAccumulator.empty(th)
@@ -223,13 +236,15 @@ class ChunkScanner:
         rel, K = clip["rel_pose"], clip["intrinsics"]
         medians, shares = [], []
         for t in range(1, len(frames)):
-            d0, d1 = frames[t - 1][2], frames[t][2]
-            if d0 is None or d1 is None or not np.isfinite(rel[t]).all():
+            f0, f1 = frames[t - 1], frames[t]
+            if f0.depth is None or f1.depth is None or not np.isfinite(rel[t]).all():
                 continue
-            wkey = (frames[t - 1][4], frames[t][4], rel[t].tobytes(), K[t - 1].tobytes(), K[t].tobytes())
+            wkey = (f0.key, f1.key, rel[t].tobytes(), K[t - 1].tobytes(), K[t].tobytes())
             res = self._warps.get(wkey)
             if res is None:
-                resid = warp.warp_residuals(d0, K[t - 1], d1, K[t], rel[t], self.kind, th)
+                target = warp.SparseTarget(f1.sparse, th.warp_fit_rel) if f1.sparse is not None else None
+                resid = warp.warp_residuals(f0.depth, K[t - 1], f1.depth, K[t], rel[t], self.kind, th,
+                                            target=target, source=f0.sparse)
                 self.result.warp_hist.add(resid)
                 self.result.transitions += 1
                 if resid.size >= th.warp_min_points:

@@ -12,18 +12,23 @@ from .. import geometry
 from .findings import FAIL, status_of
 
 
-def check_depth(item: str, depth, th, checks: dict, hist=None):
-    """Density and range of one available depth map (H, W) float32 metres, 0 = unknown."""
-    valid = depth > 0
-    density = float(valid.mean())
+def check_depth(item: str, depth, th, checks: dict, hist=None, sparse=None):
+    """Density and range of one available depth map (H, W) float32 metres, 0 = unknown (``sparse``: its
+    :class:`~gwdata.validate.sparse.SparseDepth` where already found)."""
+    if sparse is not None:
+        z = sparse.z
+        density = z.size / max(depth.size, 1)
+    else:
+        valid = depth > 0
+        density = float(valid.mean())
+        z = depth[valid]
     lo, hi = th.depth_density_min, th.depth_density_max
     st = FAIL if (density < lo or density > hi) else status_of(density, lo, "min", th.near_threshold)
     checks["values.depth_density"].add(item, st, density, f"{density:.2%} of pixels hold depth (kind needs "
                                                           f">= {lo:.1%})")
-    if not valid.any():
+    if not z.size:
         checks["values.depth_range"].add(item, FAIL, 0.0, "no valid depth")
         return
-    z = depth[valid]
     zmin = float(z.min())
     if z.size > 20000:  # a regular subsample: the median and the histogram do not need every pixel
         z = z[:: z.size // 10000]

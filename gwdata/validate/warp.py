@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..imaging import mask_pixels
+from .sparse import SparseDepth
 
 
 def _bilinear_inverse_depth(depth, u, v, ratio):
@@ -41,85 +42,103 @@ class SparseTarget:
 
     At a query point the valid pixels of a (2 rx + 1) x (2 ry + 1) window around its nearest pixel are fitted
     with an affine function of (u, v) by least squares, which is exact for a planar surface (inverse depth is
-    affine in the image for a plane), and the fit is evaluated at the sub-pixel query position. Window sums
-    come from prefix sums of the returns' moments, two lookups per window row and query (through a dense table
-    of how many returns precede each pixel, not a search). A fit is refused where fewer than 6
-    pixels support it, where they do not span both image directions (one scan line), or where its RMS residual
-    exceeds ``fit_rel`` of the value (the window straddles a depth step).
+    affine in the image for a plane), and the fit is evaluated at the sub-pixel query position. The returns of
+    one window row form one contiguous run in row-major order, found by two lookups in
+    :attr:`SparseDepth.before`; a window holds ~10 returns, so its moments are summed over them directly,
+    centred on the query (well conditioned). A fit is refused where fewer than 6 pixels support it, where they
+    do not span both image directions (one scan line), or where its RMS residual exceeds ``fit_rel`` of the
+    value (the window straddles a depth step).
     """
 
     MIN_SUPPORT = 6
 
     def __init__(self, depth, fit_rel: float):
-        H, W = depth.shape
+        """``depth``: (H, W) float32 metres (0 = unknown) or its :class:`SparseDepth`."""
+        sp = depth if isinstance(depth, SparseDepth) else SparseDepth(depth)
+        H, W = sp.shape
         self.rx, self.ry = max(2, int(np.ceil(0.012 * W))), max(3, int(np.ceil(0.04 * H)))
         self.fit_rel = fit_rel
         self.W, self.H = W, H
-        v, u = mask_pixels(depth > 0)  # row-major: sorted by (row, column)
-        inv = 1.0 / depth[v, u].astype(np.float64)
-        uc, vc = u - W / 2.0, v - H / 2.0  # centred coordinates keep the sums well conditioned
-        terms = np.stack([np.ones_like(inv), uc, vc, uc * uc, uc * vc, vc * vc, inv, inv * uc, inv * vc, inv * inv], 1)
-        # prefix sums of the 10 moments over the returns in row-major order: the returns of one row inside a
-        # column range are one contiguous run, so a window sum is two lookups per row of the window.
-        # before[r * W + c]: the number of returns ahead of pixel (r, c) in row-major order (c = W: the row's end)
-        self.before = np.concatenate([[0], np.cumsum((depth > 0).reshape(-1), dtype=np.int64)])
-        self.prefix = np.concatenate([np.zeros((1, 10)), np.cumsum(terms, 0)])
+        self.sparse = sp
+        self.u, self.v = sp.u.astype(np.float64), sp.v.astype(np.float64)
+        self.inv = 1.0 / sp.z.astype(np.float64)
 
-    def _window_sums(self, pu, pv):
+    def _windows(self, pu, pv):
+        """(indices (T,) of the returns in each query's window, query after query; counts (N,) per query)."""
         u0, u1 = np.clip(pu - self.rx, 0, self.W), np.clip(pu + self.rx + 1, 0, self.W)
-        r = pv[None, :] + np.arange(-self.ry, self.ry + 1)[:, None]  # (rows, N): every window row at once
+        r = pv[:, None] + np.arange(-self.ry, self.ry + 1)[None, :]  # (N, rows): every window row at once
+        inside = (r >= 0) & (r < self.H)
         base = np.clip(r, 0, self.H - 1) * self.W
-        lo = self.before[base + u0]
-        hi = np.where((r >= 0) & (r < self.H), self.before[base + u1], lo)  # rows off the image: empty
-        return self.prefix[hi].sum(axis=0) - self.prefix[lo].sum(axis=0)
+        before = self.sparse.before
+        lo = before[base + u0[:, None]]
+        cnt = np.where(inside, before[base + u1[:, None]] - lo, 0).ravel()
+        lo = lo.ravel().astype(np.int64)
+        # run k of cnt[k] returns starts at lo[k]: index = position in the output - output start + lo
+        start = np.cumsum(cnt) - cnt
+        idx = np.arange(int(start[-1] + cnt[-1]) if cnt.size else 0) + np.repeat(lo - start, cnt)
+        return idx, cnt.reshape(pu.size, -1).sum(1)
 
     def interpolate(self, u, v):
         """Inverse depth at points (N,) and whether it is usable."""
+        N = np.size(u)
         pu = np.clip(np.rint(u).astype(np.int64), 0, self.W - 1)
         pv = np.clip(np.rint(v).astype(np.int64), 0, self.H - 1)
-        S = self._window_sums(pu, pv)                          # (N, 10)
-        n, su, sv, suu, suv, svv, si, siu, siv, sii = S.T
-        uc, vc = u - self.W / 2, v - self.H / 2
-        # normal equations of i ~ a + b (u - uc) + c (v - vc) over the window
-        du, dv = su - n * uc, sv - n * vc
-        duu = suu - 2 * uc * su + n * uc * uc
-        duv = suv - uc * sv - vc * su + n * uc * vc
-        dvv = svv - 2 * vc * sv + n * vc * vc
-        A = np.stack([np.stack([n, du, dv], -1), np.stack([du, duu, duv], -1), np.stack([dv, duv, dvv], -1)], -2)
-        b = np.stack([si, siu - uc * si, siv - vc * si], -1)
+        idx, n = self._windows(pu, pv)
+        q = np.repeat(np.arange(N), n)
+        du, dv, iv = self.u[idx] - u[q], self.v[idx] - v[q], self.inv[idx]
+        has = n > 0
+        S = np.zeros((9, N))
+        if idx.size:
+            terms = np.stack([du, dv, du * du, du * dv, dv * dv, iv, iv * du, iv * dv, iv * iv])
+            S[:, has] = np.add.reduceat(terms, (np.cumsum(n) - n)[has], axis=1)
+        su, sv, suu, suv, svv, si, siu, siv, sii = S
+        n = n.astype(np.float64)
         ok = n >= self.MIN_SUPPORT
         # both directions must be spanned: the smaller eigenvalue of the centred second moments
-        cuu, cuv, cvv = duu - du * du / np.maximum(n, 1), duv - du * dv / np.maximum(n, 1), dvv - dv * dv / np.maximum(n, 1)
-        tr, det = cuu + cvv, cuu * cvv - cuv * cuv
-        lam = tr / 2 - np.sqrt(np.maximum(tr * tr / 4 - det, 0))
-        ok &= lam / np.maximum(n, 1) >= 0.5
-        A[~ok] = np.eye(3)
-        beta = np.linalg.solve(A, b[..., None])[..., 0]
-        value = beta[:, 0]
-        rss = sii - 2 * (beta * b).sum(1) + np.einsum("ni,nij,nj->n", beta, A, beta)
-        rms = np.sqrt(np.maximum(rss, 0) / np.maximum(n, 1))
-        ok &= (value > 0) & (rms <= self.fit_rel * np.abs(value))
-        return np.where(ok, value, 0.0), ok
+        nn = np.maximum(n, 1)
+        cuu, cuv, cvv = suu - su * su / nn, suv - su * sv / nn, svv - sv * sv / nn
+        tr, det2 = cuu + cvv, cuu * cvv - cuv * cuv
+        lam = tr / 2 - np.sqrt(np.maximum(tr * tr / 4 - det2, 0))
+        ok &= lam / nn >= 0.5
+        # normal equations of i ~ a + b du + c dv (symmetric 3 x 3), solved by cofactors; a is the value
+        c00, c01, c02 = suu * svv - suv * suv, sv * suv - su * svv, su * suv - sv * suu
+        c11, c12, c22 = n * svv - sv * sv, su * sv - n * suv, n * suu - su * su
+        det = n * c00 + su * c01 + sv * c02
+        ok &= np.abs(det) > 0
+        det = np.where(ok, det, 1.0)
+        a = (c00 * si + c01 * siu + c02 * siv) / det
+        b = (c01 * si + c11 * siu + c12 * siv) / det
+        c = (c02 * si + c12 * siu + c22 * siv) / det
+        rss = sii - (a * si + b * siu + c * siv)  # A beta = rhs: beta' A beta = beta' rhs
+        rms = np.sqrt(np.maximum(rss, 0) / nn)
+        ok &= (a > 0) & (rms <= self.fit_rel * np.abs(a))
+        return np.where(ok, a, 0.0), ok
 
 
-def warp_residuals(depth_prev, K_prev, depth_cur, K_cur, rel, kind: str, th, target=None):
-    """Relative residuals (N,) of frame t-1's points warped into frame t, and the co-visible point count.
+def warp_residuals(depth_prev, K_prev, depth_cur, K_cur, rel, kind: str, th, target=None, source=None):
+    """Relative residuals (N,) of frame t-1's points warped into frame t over the co-visible points.
 
     Args:
         depth_prev, depth_cur: (H, W) float32 metres, 0 = unknown.
         K_prev, K_cur: (3, 3) intrinsics. rel: (4, 4) T_cam_t <- cam_t-1.
-        kind: 'lidar' (sparse) or 'dense'. target: an optional prebuilt :class:`SparseTarget` of depth_cur.
+        kind: 'lidar' (sparse) or 'dense'.
+        target: an optional prebuilt :class:`SparseTarget` of depth_cur (lidar);
+        source: an optional :class:`SparseDepth` of depth_prev (lidar).
     Returns:
         residuals float64 (N,) over the co-visible points.
     """
     H, W = depth_cur.shape
-    step = int(np.ceil(np.sqrt(H * W / 10000))) if kind == "dense" else 1
-    # dense: a regular grid of about 10000 pixels keeps frames cheap; the median is stable
-    v, u = mask_pixels(depth_prev[::step, ::step] > 0)
-    if v.size > th.warp_max_points:  # an even stride over the row-major returns: the statistics are stable
+    if kind == "dense":
+        step = int(np.ceil(np.sqrt(H * W / 10000)))
+        # a regular grid of about 10000 pixels keeps frames cheap; the median is stable
+        v, u = mask_pixels(depth_prev[::step, ::step] > 0)
+        v, u = v * step, u * step
+    else:
+        source = source if source is not None else SparseDepth(depth_prev)
+        v, u = source.v, source.u
+    if v.size > th.warp_max_points:  # an even stride over the row-major points: the statistics are stable
         keep = np.linspace(0, v.size - 1, th.warp_max_points).astype(np.int64)
         v, u = v[keep], u[keep]
-    v, u = v * step, u * step
     z = depth_prev[v, u].astype(np.float64)
     K = np.asarray(K_prev, dtype=np.float64)
     x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0] * z
