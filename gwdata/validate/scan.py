@@ -72,11 +72,13 @@ class _LRU(OrderedDict):
         super().__init__()
         self.cap = cap
 
-    def put(self, k, v):
-        self[k] = v
+    def __setitem__(self, k, v):
+        super().__setitem__(k, v)
         self.move_to_end(k)
         while len(self) > self.cap:
             self.popitem(last=False)
+
+    put = __setitem__
 
 
 class _Frame(NamedTuple):
@@ -112,6 +114,9 @@ class ChunkScanner:
         self._headers_ok = set()
         self._frames = _LRU(64)
         self._warps = _LRU(64)
+        # member bytes by offset, already CRC-checked in this segment: overlapping clips share frames, whose
+        # members are then read and checked once
+        self._members = _LRU(512)
 
     # ------------------------------------------------------------------ integrity of one clip's bytes
     def _headers(self, row: dict) -> list:
@@ -140,7 +145,7 @@ class ChunkScanner:
         problems = self._headers(row)
         self.checks["integrity.index"].add(row["key"], FAIL if problems else PASS, reason="; ".join(problems[:2]))
         try:
-            members = self.ds.read_members(i)
+            members = self.ds.read_members(i, _shared=self._members)
         except GwdataError as e:
             self.checks["integrity.members"].add(row["key"], FAIL, reason=str(e))
             return None
@@ -178,6 +183,7 @@ class ChunkScanner:
             self._headers_ok.clear()
             self._frames.clear()
             self._warps.clear()
+            self._members.clear()
         members = self._read(i, row)
         if members is None:
             checks["integrity.decode"].add(row["key"], FAIL, reason=f"clip {row['key']} in {row['shard']} not "
