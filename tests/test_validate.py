@@ -303,7 +303,7 @@ def test_exit_codes_2_and_3(tmp_path, ns224, monkeypatch):
     def boom(*a, **k):
         raise ZeroDivisionError("a bug")
 
-    monkeypatch.setattr(chain, "check_clip", boom)
+    monkeypatch.setattr(chain, "check_clips", boom)
     res = CliRunner().invoke(cli, ["validate", str(ns224["clean"]), "--no-progress", "--workers", "1",
                                    "--report", str(tmp_path / "r")])
     assert res.exit_code == 3 and "Traceback" in res.output and "ZeroDivisionError" in res.output

@@ -1,5 +1,6 @@
 """The validator's numerical kernels against plain computations: the sparse-depth returns, windows and
-planar fits, the sparse and dense depth-edge rules, the vectorised sub-grid peaks of the bootstrap, and the fast 2-D nonzero."""
+planar fits, the sparse and dense depth-edge rules, the vectorised sub-grid peaks of the bootstrap, the fast 2-D
+nonzero, the frame schema's header shape, and the per-clip checks batched over clips."""
 
 import numpy as np
 import pytest
@@ -193,3 +194,50 @@ def test_frame_schema_reads_the_channel_count_from_the_jpeg_header():
     checks = new_checks(thresholds_for("lidar"))
     schema.check_frame("f", grey, None, False, True, (20, 30), checks, image_shape=(20, 30, 3))
     assert checks["schema.layout"].status == "fail"  # flagged unavailable but not black
+
+
+def test_batched_clip_checks_give_each_clip_its_own_outcome(tiny_mix):
+    """Clips with missing poses, bad intrinsics or reverse travel checked in one batch report exactly what each
+    reports checked alone: the masks of one clip never reach another."""
+    import copy
+
+    from gwdata import clip as clipfmt
+    from gwdata import open_dataset
+    from gwdata.validate import chain, values
+    from gwdata.validate.catalog import new_checks
+    from gwdata.validate.scan import SMALL_FIELDS
+
+    ds = open_dataset(tiny_mix.datasets["openscene"])  # 13 clips, 9 with a trajectory
+    th = thresholds_for("lidar")
+    base = [clipfmt.decode_clip(ds.read_members(i), fields=SMALL_FIELDS) for i in range(len(ds))]
+    clips = []
+    for n in range(24):
+        c = copy.deepcopy(base[n % len(base)])
+        c["meta"] = dict(c["meta"], key=f"clip{n}")
+        F = c["rel_pose"].shape[0]
+        if n % 6 == 1:
+            c["T_cur_ego"][n % F] = np.nan
+            c["rel_pose"][n % F] = np.nan
+            c["pose_enc"][n % F] = np.nan
+        elif n % 6 == 2:
+            c["T_cur_ego"][:, :3, 3] *= -1  # travel backwards
+        elif n % 6 == 3:
+            c["intrinsics"][n % F, 0, 0] = -5.0
+        elif n % 6 == 4:
+            c["T_cur_ego"][1:] = np.nan  # a single posed frame
+            c["ego_status_valid"][:] = False
+        clips.append(c)
+
+    def outcome(checks):
+        return {k: (c.counts, c.worst, c.worst_item, sorted(c.sample), sorted(c.offenders))
+                for k, c in checks.items()}
+
+    alone, batched = new_checks(th), new_checks(th)
+    with np.errstate(all="ignore"):
+        for c in clips:
+            values.check_clips([c], th, alone)
+            chain.check_clips([c], th, alone)
+        values.check_clips(clips, th, batched)
+        chain.check_clips(clips, th, batched)
+    assert outcome(batched) == outcome(alone)
+    assert alone["geometry.chain_heading"].status != "pass" and alone["values.intrinsics"].status == "fail"

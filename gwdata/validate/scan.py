@@ -102,6 +102,8 @@ class ChunkScanner:
     hold it.
     """
 
+    BATCH = 64  # clips per batched value/chain check: numpy's per-call cost shared, memory still small
+
     def __init__(self, manifest_path: str, depth_kind: str):
         self.ds = open_dataset(manifest_path)
         self.kind = depth_kind
@@ -117,6 +119,7 @@ class ChunkScanner:
         # member bytes by offset, already CRC-checked in this segment: overlapping clips share frames, whose
         # members are then read and checked once
         self._members = _LRU(512)
+        self._pending = []  # decoded small fields of clips awaiting the batched value and chain checks
 
     # ------------------------------------------------------------------ integrity of one clip's bytes
     def _headers(self, row: dict) -> list:
@@ -172,6 +175,9 @@ class ChunkScanner:
     def scan(self, indices, rows):
         for i, row in zip(indices, rows):
             self._scan_clip(int(i), row)
+        t = time.process_time()
+        self._flush()
+        self.result.check_s += time.process_time() - t
         self.reader.close()
         return self.result
 
@@ -232,10 +238,17 @@ class ChunkScanner:
                 if acc is None:
                     acc = r.align[stream_key] = alignment.AlignmentAccumulator.empty(th)
                 acc.add(meta["frame_tokens"][k], scores, tscores, n, motion is not None)
-        values.check_clip(clip, th, checks)
-        chain.check_clip(clip, th, checks)
+        self._pending.append(clip)  # the value and chain checks run over many clips at once
+        if len(self._pending) >= self.BATCH:
+            self._flush()
         self._warp_clip(clip, frames, key)
         r.check_s += time.process_time() - t1
+
+    def _flush(self):
+        if self._pending:
+            values.check_clips(self._pending, self.th, self.checks)
+            chain.check_clips(self._pending, self.th, self.checks)
+            self._pending = []
 
     def _warp_clip(self, clip, frames, key):
         th = self.th

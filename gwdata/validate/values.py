@@ -1,7 +1,7 @@
 """Level 3, values: depth range and density against the depth kind, plausible intrinsics, pose_enc against
 rel_pose, timestamps at the step, vehicle limits, and upright cameras at a plausible height.
 
-Depth is checked once per stored frame (:func:`check_depth`), the rest once per clip (:func:`check_clip`).
+Depth is checked once per stored frame (:func:`check_depth`), the rest once per clip (:func:`check_clips`).
 """
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import geometry
+from .batch import add_max_pairs, by_layout, masked_max, stacked
 from .findings import FAIL, status_of
 
 
@@ -45,100 +46,135 @@ def check_depth(item: str, depth, th, checks: dict, hist=None, sparse=None):
 
 
 def check_clip(clip: dict, th, checks: dict):
-    meta = clip["meta"]
-    key = meta["key"]
-    H, W = meta["image_hw"]
-    F = meta["n_obs"] + meta["n_fut"]
-    K = clip["intrinsics"].astype(np.float64)
-    enc = clip["pose_enc"].astype(np.float64)
+    """The per-clip value checks of one clip (:func:`check_clips` of one)."""
+    check_clips([clip], th, checks)
+
+
+def check_clips(clips: list, th, checks: dict):
+    """Intrinsics, pose_enc against rel_pose, timestamps, vehicle limits and camera mounting of each clip (decoded
+    small fields that passed the schema checks), vectorised over the clips of each layout: numpy's per-call cost,
+    not the arithmetic, is what a clip's handful of frames costs."""
+    for group in by_layout(clips):
+        _check_group(group, th, checks)
+
+
+def _check_group(clips: list, th, checks: dict):
+    meta = [c["meta"] for c in clips]
+    keys = [m["key"] for m in meta]
+    H, W = meta[0]["image_hw"]
+    F = meta[0]["n_obs"] + meta[0]["n_fut"]
+    K = stacked(clips, "intrinsics", np.float64)          # (C, F, 3, 3)
+    enc = stacked(clips, "pose_enc", np.float64)          # (C, F, 9)
+    rel = stacked(clips, "rel_pose")                      # (C, F, 4, 4)
+    Tc = stacked(clips, "T_cur_ego")
+    Tec = stacked(clips, "T_ego_cam")
+    t = np.array([m["timestamps_us"] for m in meta], dtype=np.float64) * 1e-6   # (C, F)
+    step = np.array([float(m["step_s"]) for m in meta])
 
     # intrinsics
-    bad = []
     m = th.principal_point_margin_px
-    cx, cy, fx, fy = K[:, 0, 2], K[:, 1, 2], K[:, 0, 0], K[:, 1, 1]
-    if np.any((cx < -m) | (cx > W - 1 + m) | (cy < -m) | (cy > H - 1 + m)):
-        bad.append(f"principal point outside the {W}x{H} image")
-    if np.any(fx <= 0) or np.any(fy <= 0):
-        bad.append("focal length not positive")
-    else:
-        if np.any(np.abs(fy / fx - 1) > th.aspect_tolerance):
-            bad.append(f"fy/fx = {float(np.max(np.abs(fy / fx - 1))) + 1:.3f}")
+    cx, cy, fx, fy = K[..., 0, 2], K[..., 1, 2], K[..., 0, 0], K[..., 1, 1]
+    outside = ((cx < -m) | (cx > W - 1 + m) | (cy < -m) | (cy > H - 1 + m)).any(1)
+    nonpos = ((fx <= 0) | (fy <= 0)).any(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        aspect = np.abs(fy / fx - 1)
         fov_w = np.degrees(2 * np.arctan(W / 2 / fx))
-        if np.any((fov_w < th.fov_w_min_deg) | (fov_w > th.fov_w_max_deg)):
-            bad.append(f"horizontal FoV {float(fov_w.min()):.1f} deg outside [{th.fov_w_min_deg}, "
-                       f"{th.fov_w_max_deg}]")
-    ok = np.isfinite(enc).all(axis=1)
-    mismatch = 0.0
-    if ok.any() and np.all(fx > 0) and np.all(fy > 0):
-        fh = (H / 2) / np.tan(enc[ok, 7] / 2)
-        fw = (W / 2) / np.tan(enc[ok, 8] / 2)
-        mismatch = float(max(np.abs(fh / fy[ok] - 1).max(), np.abs(fw / fx[ok] - 1).max()))
-    st = FAIL if bad else status_of(mismatch, th.fov_vs_focal_rel, "max", th.near_threshold)
-    checks["values.intrinsics"].add(key, st, mismatch, "; ".join(bad) or f"pose_enc FoV off the focal length by "
-                                                                        f"{mismatch:.1e} (rel)")
+        ok = np.isfinite(enc).all(axis=2)                  # (C, F)
+        fh = (H / 2) / np.tan(enc[..., 7] / 2)
+        fw = (W / 2) / np.tan(enc[..., 8] / 2)
+        off = np.maximum(np.abs(fh / fy - 1), np.abs(fw / fx - 1))
+    positive = ((fx > 0) & (fy > 0)).all(1)  # (NaN focal lengths are neither)
+    mismatch = np.where(ok.any(1) & positive, masked_max(off, ok, 0.0), 0.0)
+    for c, key in enumerate(keys):
+        bad = []
+        if outside[c]:
+            bad.append(f"principal point outside the {W}x{H} image")
+        if nonpos[c]:
+            bad.append("focal length not positive")
+        else:
+            if np.any(aspect[c] > th.aspect_tolerance):
+                bad.append(f"fy/fx = {float(np.max(aspect[c])) + 1:.3f}")
+            if np.any((fov_w[c] < th.fov_w_min_deg) | (fov_w[c] > th.fov_w_max_deg)):
+                bad.append(f"horizontal FoV {float(fov_w[c].min()):.1f} deg outside [{th.fov_w_min_deg}, "
+                           f"{th.fov_w_max_deg}]")
+        mm = float(mismatch[c])
+        st = FAIL if bad else status_of(mm, th.fov_vs_focal_rel, "max", th.near_threshold)
+        checks["values.intrinsics"].add(key, st, mm, "; ".join(bad) or f"pose_enc FoV off the focal length by "
+                                                                       f"{mm:.1e} (rel)")
 
-    # pose_enc decodes back to rel_pose
-    rel = clip["rel_pose"]
-    if ok.any():
-        T, _ = geometry.pose_encoding_to_extrinsic(enc[ok], (H, W))
-        dt = float(np.abs(T[:, :3, 3] - rel[ok, :3, 3]).max())
-        dr = float(geometry.rotation_angle(np.swapaxes(T[:, :3, :3], 1, 2) @ rel[ok, :3, :3]).max())
-        st = status_of(dt, th.pose_enc_translation_m, "max", th.near_threshold)
-        if dr > th.pose_enc_rotation_rad:
-            st = FAIL
-        checks["values.pose_enc"].add(key, st, dt, f"decoded pose_enc off rel_pose by {dt:.2e} m, {dr:.2e} rad")
+    # pose_enc decodes back to rel_pose (its translation is stored as is; its rotation as an XYZW quaternion)
+    q = enc[..., 3:7]
+    decodable = ok & (np.linalg.norm(np.where(ok[..., None], q, 0), axis=2) > 1e-12)
+    dt = np.full(ok.shape, np.inf)
+    dr = np.full(ok.shape, np.inf)
+    if decodable.any():
+        R = geometry.quat_xyzw_to_matrix(q[decodable])
+        dt[decodable] = np.abs(enc[..., :3][decodable] - rel[..., :3, 3][decodable]).max(1)
+        dr[decodable] = geometry.rotation_angle(np.swapaxes(R, 1, 2) @ rel[..., :3, :3][decodable])
+    dt, dr = masked_max(dt, ok, 0.0), masked_max(dr, ok, 0.0)
+    add_max_pairs(checks["values.pose_enc"], keys, np.flatnonzero(ok.any(1)), dt, th.pose_enc_translation_m, dr,
+                  th.pose_enc_rotation_rad, th.near_threshold,
+                  lambda c: f"decoded pose_enc off rel_pose by {dt[c]:.2e} m, {dr[c]:.2e} rad")
 
     # timestamps at the declared step
-    t = np.asarray(meta["timestamps_us"], dtype=np.float64) * 1e-6
-    step = float(meta["step_s"])
     if F > 1:
-        dts = np.diff(t)
-        dev = float(np.abs(dts - step).max() / step)
-        st = FAIL if np.any(dts <= 0) else status_of(dev, th.step_tolerance, "max", th.near_threshold)
-        checks["values.timestamps"].add(key, st, dev, f"frame spacing {dts.min():.3f}..{dts.max():.3f} s at a "
-                                                      f"{step} s step")
+        dts = np.diff(t, axis=1)
+        dev = np.abs(dts - step[:, None]).max(1) / step
+        for c, key in enumerate(keys):
+            st = FAIL if np.any(dts[c] <= 0) else status_of(float(dev[c]), th.step_tolerance, "max",
+                                                             th.near_threshold)
+            checks["values.timestamps"].add(key, st, float(dev[c]), f"frame spacing {dts[c].min():.3f}.."
+                                                                    f"{dts[c].max():.3f} s at a {step[c]} s step")
 
-    # vehicle limits from the poses (finite differences at the clip step) and from ego_status
-    Tc = clip["T_cur_ego"]
-    good = np.isfinite(Tc).all(axis=(1, 2))
-    shares, worst = [], ""
-    idx = np.flatnonzero(good)
-    if idx.size >= 2:
-        p = Tc[idx, :3, 3]
-        tt = t[idx]
-        dt_ = np.diff(tt)
-        v = np.linalg.norm(np.diff(p, axis=0), axis=1) / dt_
-        yaw = np.unwrap(geometry.yaw_of(Tc[idx]))
-        yr = np.abs(np.diff(yaw)) / dt_
-        Rrel = np.swapaxes(Tc[idx[:-1], :3, :3], 1, 2) @ Tc[idx[1:], :3, :3]
+    # vehicle limits from the poses (finite differences at the clip step, between consecutive frames with a
+    # pose) and from ego_status
+    good = np.isfinite(Tc).all(axis=(2, 3))
+    n_good = good.sum(1)
+    order = np.argsort(~good, axis=1, kind="stable")       # each clip's posed frames first, in frame order
+    P = np.take_along_axis(Tc, order[..., None, None], 1)
+    tt = np.take_along_axis(t, order, 1)
+    pair = np.arange(F - 1)[None] < (n_good - 1)[:, None]   # (C, F-1): both ends posed
+    p = P[..., :3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dt_ = np.diff(tt, axis=1)
+        v = np.linalg.norm(np.diff(p, axis=1), axis=2) / dt_
+        yaw = geometry.yaw_of(P)
+        dd = np.diff(yaw, axis=1)
+        dyaw = np.where(np.abs(dd) < np.pi, dd, geometry.wrap_angle(dd))  # np.unwrap's steps
+        yr = np.abs(dyaw) / dt_
+        Rrel = np.swapaxes(P[:, :-1, :3, :3], 2, 3) @ P[:, 1:, :3, :3]
         # tilt change: rotation between adjacent frames once its yaw part is removed
-        dyaw = np.diff(yaw)
-        tilt = geometry.rotation_angle(np.swapaxes(geometry.rotation_z(dyaw), 1, 2) @ Rrel)
-        cand = [("speed", v.max(), th.speed_max), ("yaw rate", yr.max(), th.yaw_rate_max),
-                ("tilt change", tilt.max(), th.tilt_step_max_rad)]
-        if idx.size >= 3:
-            vv = np.diff(p, axis=0) / dt_[:, None]
-            acc = np.linalg.norm(np.diff(vv, axis=0), axis=1) / (0.5 * (tt[2:] - tt[:-2]))
-            cand.append(("acceleration", acc.max(), th.accel_max))
-        for name, val, lim in cand:
-            shares.append((float(val) / lim, f"{name} {float(val):.3g} (limit {lim:.3g})"))
-    es, ev = clip["ego_status"].astype(np.float64), clip["ego_status_valid"]
-    for i, name, lim in ((0, "ego_status vx", th.speed_max), (2, "ego_status ax", th.accel_max),
-                         (5, "ego_status yaw_rate", th.yaw_rate_max)):
-        if ev[i]:
-            shares.append((abs(es[i]) / lim, f"{name} {es[i]:.3g} (limit {lim:.3g})"))
-    if shares:
-        share, worst = max(shares)
-        checks["values.vehicle_limits"].add(key, status_of(share, 1.0, "max", th.near_threshold), share, worst)
+        tilt = geometry.rotation_angle(np.swapaxes(geometry.rotation_z(np.where(pair, dyaw, 0)), 2, 3) @
+                                       np.where(pair[..., None, None], Rrel, np.eye(3)))
+        vv = np.diff(p, axis=1) / dt_[..., None]
+        acc = np.linalg.norm(np.diff(vv, axis=1), axis=2) / (0.5 * (tt[:, 2:] - tt[:, :-2]))
+    triple = np.arange(F - 2)[None] < (n_good - 2)[:, None]
+    pose_figures = [("speed", masked_max(v, pair), th.speed_max), ("yaw rate", masked_max(yr, pair), th.yaw_rate_max),
+                    ("tilt change", masked_max(tilt, pair), th.tilt_step_max_rad),
+                    ("acceleration", masked_max(acc, triple), th.accel_max)]
+    es, ev = stacked(clips, "ego_status", np.float64), stacked(clips, "ego_status_valid")
+    for c, key in enumerate(keys):
+        shares = []
+        if n_good[c] >= 2:
+            shares += [(float(val[c]) / lim, name, float(val[c]), lim) for name, val, lim in pose_figures
+                       if name != "acceleration" or n_good[c] >= 3]
+        for i, name, lim in ((0, "ego_status vx", th.speed_max), (2, "ego_status ax", th.accel_max),
+                             (5, "ego_status yaw_rate", th.yaw_rate_max)):
+            if ev[c, i]:
+                shares.append((abs(es[c, i]) / lim, name, float(es[c, i]), lim))
+        if shares:
+            share = max(s[0] for s in shares)
+            worst = max(f"{name} {val:.3g} (limit {lim:.3g})" for s, name, val, lim in shares if s == share)
+            checks["values.vehicle_limits"].add(key, status_of(share, 1.0, "max", th.near_threshold), share, worst)
 
     # camera mounting: upright, plausible height above the ego origin
-    Tec = clip["T_ego_cam"]
-    down = Tec[:, :3, 1]  # the camera's y axis (image down) in ego coordinates
-    tilt_deg = float(np.degrees(np.arccos(np.clip(-down[:, 2], -1, 1))).max())
-    height = Tec[:, 2, 3]
-    st = status_of(tilt_deg, th.camera_down_max_deg, "max", th.near_threshold)
-    reason = f"camera y axis {tilt_deg:.1f} deg off ego -z"
-    if np.any((height < th.camera_height_min_m) | (height > th.camera_height_max_m)):
-        st = FAIL
-        reason += f"; camera {float(height.min()):.2f} m above the ego origin"
-    checks["values.camera_mounting"].add(key, st, tilt_deg, reason)
+    down = Tec[..., :3, 1]  # the camera's y axis (image down) in ego coordinates
+    tilt_deg = np.degrees(np.arccos(np.clip(-down[..., 2], -1, 1))).max(1)
+    height = Tec[..., 2, 3]
+    for c, key in enumerate(keys):
+        st = status_of(float(tilt_deg[c]), th.camera_down_max_deg, "max", th.near_threshold)
+        reason = f"camera y axis {tilt_deg[c]:.1f} deg off ego -z"
+        if np.any((height[c] < th.camera_height_min_m) | (height[c] > th.camera_height_max_m)):
+            st = FAIL
+            reason += f"; camera {float(height[c].min()):.2f} m above the ego origin"
+        checks["values.camera_mounting"].add(key, st, float(tilt_deg[c]), reason)
