@@ -79,10 +79,14 @@ def depth_edges(depth, kind: str, th, sparse=None) -> tuple:
         gap = max(3, int(np.ceil(0.02 * W)))
         sp = sparse if sparse is not None else SparseDepth(depth)
         v, u, zr = sp.v, sp.u, sp.z
-        best = np.full(v.size, gap + 1, np.int64)
-        pick = np.full(v.size, -1, np.int64)
+        # the same row first (ties keep it): in row-major order a return's next one on its row is the next return
+        nxt = np.minimum(np.arange(1, v.size + 1), max(v.size - 1, 0))
+        dx = u[nxt] - u
+        found = (v[nxt] == v) & (dx >= 1) & (dx <= gap)
+        best = np.where(found, dx, gap + 1)
+        pick = np.where(found, nxt, -1)
         dy_of = np.zeros(v.size, np.int64)
-        for dy in (0, -1, 1):  # the same row first: ties keep it
+        for dy in (-1, 1):
             row = v + dy
             ok = (row >= 0) & (row < H)
             j = sp.first_at_or_after(np.where(ok, row, 0), u + 1)  # u + 1 = W: the row's end
