@@ -203,7 +203,7 @@ def test_batched_clip_checks_give_each_clip_its_own_outcome(tiny_mix):
 
     from gwdata import clip as clipfmt
     from gwdata import open_dataset
-    from gwdata.validate import chain, values
+    from gwdata.validate import chain, schema, values
     from gwdata.validate.catalog import new_checks
     from gwdata.validate.scan import SMALL_FIELDS
 
@@ -226,6 +226,9 @@ def test_batched_clip_checks_give_each_clip_its_own_outcome(tiny_mix):
         elif n % 6 == 4:
             c["T_cur_ego"][1:] = np.nan  # a single posed frame
             c["ego_status_valid"][:] = False
+        elif n % 6 == 5:
+            c["meta"]["available"] = dict(c["meta"]["available"], pose=[True] * (F - 1) + [False])
+            c["T_ego_cam"][0, :3, :3] *= 1.01  # not a rotation
         clips.append(c)
 
     def outcome(checks):
@@ -235,9 +238,13 @@ def test_batched_clip_checks_give_each_clip_its_own_outcome(tiny_mix):
     alone, batched = new_checks(th), new_checks(th)
     with np.errstate(all="ignore"):
         for c in clips:
+            schema.check_clips([c], alone, th)
             values.check_clips([c], th, alone)
             chain.check_clips([c], th, alone)
+        schema.check_clips(clips, batched, th)
         values.check_clips(clips, th, batched)
         chain.check_clips(clips, th, batched)
     assert outcome(batched) == outcome(alone)
-    assert alone["geometry.chain_heading"].status != "pass" and alone["values.intrinsics"].status == "fail"
+    for name in ("geometry.chain_heading", "values.intrinsics", "schema.finite", "schema.availability",
+                 "schema.rotations"):
+        assert alone[name].counts["fail"] + alone[name].counts["warn"] > 0, name

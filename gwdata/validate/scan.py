@@ -102,7 +102,7 @@ class ChunkScanner:
     hold it.
     """
 
-    BATCH = 64  # clips per batched value/chain check: numpy's per-call cost shared, memory still small
+    BATCH = 64  # clips per batched per-clip check: numpy's per-call cost shared, memory still small
 
     def __init__(self, manifest_path: str, depth_kind: str):
         self.ds = open_dataset(manifest_path)
@@ -119,7 +119,7 @@ class ChunkScanner:
         # member bytes by offset, already CRC-checked in this segment: overlapping clips share frames, whose
         # members are then read and checked once
         self._members = _LRU(512)
-        self._pending = []  # decoded small fields of clips awaiting the batched value and chain checks
+        self._pending = []  # decoded small fields of clips awaiting the batched per-clip checks
 
     # ------------------------------------------------------------------ integrity of one clip's bytes
     def _headers(self, row: dict) -> list:
@@ -208,7 +208,7 @@ class ChunkScanner:
         t1 = time.process_time()
         r.decode_s += t1 - t0
         r.clips += 1
-        if not schema.check_clip(clip, checks, th):
+        if not schema.check_layout(clip, checks):
             r.check_s += time.process_time() - t1
             return
         hw = tuple(meta["image_hw"])
@@ -238,7 +238,7 @@ class ChunkScanner:
                 if acc is None:
                     acc = r.align[stream_key] = alignment.AlignmentAccumulator.empty(th)
                 acc.add(meta["frame_tokens"][k], scores, tscores, n, motion is not None)
-        self._pending.append(clip)  # the value and chain checks run over many clips at once
+        self._pending.append(clip)  # the finite, rotation, value and chain checks run over many clips at once
         if len(self._pending) >= self.BATCH:
             self._flush()
         self._warp_clip(clip, frames, key)
@@ -246,6 +246,7 @@ class ChunkScanner:
 
     def _flush(self):
         if self._pending:
+            schema.check_clips(self._pending, self.checks, self.th)
             values.check_clips(self._pending, self.th, self.checks)
             chain.check_clips(self._pending, self.th, self.checks)
             self._pending = []

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import clip as clipfmt
+from .batch import by_layout, stacked
 from .findings import FAIL, PASS, WARN
 from .thresholds import DEPTH_KINDS
 
@@ -62,23 +63,29 @@ def meta_problems(meta) -> list:
     return out
 
 
-def _rot_dev(T) -> float:
-    """Largest deviation of 4x4 transforms (N, 4, 4) from rigid: |R R^T - I|, |det R - 1|, |last row - e4|."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape[0] == 0:
-        return 0.0
-    R = T[:, :3, :3]
-    orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max()
-    a, b, c = R[:, 0], R[:, 1], R[:, 2]  # det by the triple product: np.linalg.det costs a LAPACK call per block
-    det = np.abs(a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1]) - a[:, 1] * (b[:, 0] * c[:, 2] - b[:, 2] * c[:, 0])
-                 + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]) - 1).max()
-    row = np.abs(T[:, 3] - np.array([0, 0, 0, 1.0])).max()
-    return float(max(orth, det, row))
+def _rot_devs(T) -> np.ndarray:
+    """Deviation from rigid of each transform (..., 4, 4): the largest of |R R^T - I|, |det R - 1|, |last row - e4|."""
+    R = T[..., :3, :3]
+    orth = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-2, -1))
+    a, b, c = R[..., 0, :], R[..., 1, :], R[..., 2, :]  # det by the triple product: np.linalg.det is a LAPACK call
+    det = (a[..., 0] * (b[..., 1] * c[..., 2] - b[..., 2] * c[..., 1]) - a[..., 1] * (b[..., 0] * c[..., 2] -
+           b[..., 2] * c[..., 0]) + a[..., 2] * (b[..., 0] * c[..., 1] - b[..., 1] * c[..., 0]))
+    row = np.abs(T[..., 3, :] - np.array([0, 0, 0, 1.0])).max(axis=-1)
+    return np.maximum(np.maximum(orth, np.abs(det - 1)), row)
 
 
 def check_clip(clip: dict, checks: dict, th) -> bool:
-    """Schema checks of one clip's meta and small arrays; returns False when the layout is too broken for the
-    value and geometry checks to run on it."""
+    """Schema checks of one clip (:func:`check_layout`, then :func:`check_clips`); False when the layout is too
+    broken for the value and geometry checks to run on it."""
+    if not check_layout(clip, checks):
+        return False
+    check_clips([clip], checks, th)
+    return True
+
+
+def check_layout(clip: dict, checks: dict) -> bool:
+    """Keys, types, dtypes and shapes of one clip's meta and small arrays; returns False when the layout is too
+    broken for any further check to run on it."""
     meta = clip["meta"]
     key = str(meta.get("key", "?")) if isinstance(meta, dict) else "?"
     problems = meta_problems(meta)
@@ -103,64 +110,87 @@ def check_clip(clip: dict, checks: dict, th) -> bool:
         checks["schema.layout"].add(key, FAIL, reason="; ".join(problems[:3]))
         return False
     checks["schema.layout"].add(key, PASS)
-
-    av = meta["available"]
-    pose = np.asarray(av["pose"], bool)
-    c = meta["n_obs"] - 1
-    rel_ok = np.zeros(F, bool)
-    rel_ok[0] = True
-    rel_ok[1:] = pose[1:] & pose[:-1]
-    cur_ok = pose & pose[c]
-    bad = []
-    finite_rel = np.isfinite(clip["rel_pose"]).all(axis=(1, 2))
-    finite_enc = np.isfinite(clip["pose_enc"]).all(axis=1)
-    finite_cur = np.isfinite(clip["T_cur_ego"]).all(axis=(1, 2))
-    if np.any(rel_ok & ~finite_rel) or np.any(rel_ok & ~finite_enc):
-        bad.append(f"rel_pose/pose_enc not finite at available frames {np.flatnonzero(rel_ok & ~finite_rel).tolist()}")
-    if np.any(cur_ok & ~finite_cur):
-        bad.append(f"T_cur_ego not finite at available frames {np.flatnonzero(cur_ok & ~finite_cur).tolist()}")
-    for name in ("intrinsics", "T_ego_cam"):
-        if not np.isfinite(clip[name]).all():
-            bad.append(f"{name} not finite")
-    if av["trajectory"] and not np.isfinite(clip["trajectory"]).all():
-        bad.append("trajectory marked available but not finite")
-    valid = clip["ego_status_valid"]
-    if not np.isfinite(clip["ego_status"][valid]).all():
-        bad.append("ego_status not finite where ego_status_valid")
-    bv = agents["valid"]
-    if n and not np.isfinite(agents["boxes"][bv]).all():
-        bad.append("agent boxes not finite where valid")
-    checks["schema.finite"].add(key, FAIL if bad else PASS, reason="; ".join(bad))
-
-    flags = []
-    if np.any(~rel_ok[1:] & finite_rel[1:]):
-        flags.append("rel_pose finite where a pose is flagged unavailable")
-    if bool(av["trajectory"]) == bool(np.isnan(clip["trajectory"]).all()):
-        flags.append("available.trajectory disagrees with the trajectory's NaNs")
-    if not np.array_equal(valid, np.isfinite(clip["ego_status"])):
-        flags.append("ego_status_valid disagrees with the NaNs of ego_status")
-    if bool(av["ego_status"]) != bool(np.isfinite(clip["ego_status"][0])):
-        flags.append("available.ego_status disagrees with ego_status[0]")
-    if not av["agents"] and n:
-        flags.append("agents flagged unavailable but boxes are stored")
-    missing = [f"{k}{np.flatnonzero(~np.asarray(av[k], bool)).tolist()}" for k in ("image", "depth", "pose")
-               if not all(av[k])]
-    if flags:
-        checks["schema.availability"].add(key, FAIL, reason="; ".join(flags))
-    elif missing:
-        checks["schema.availability"].add(key, WARN, reason="flagged unavailable: " + ", ".join(missing))
-    else:
-        checks["schema.availability"].add(key, PASS)
-
-    blocks = [clip["T_ego_cam"], clip["rel_pose"][rel_ok & finite_rel], clip["T_cur_ego"][cur_ok & finite_cur]]
-    dev = _rot_dev(np.concatenate(blocks))
-    q = clip["pose_enc"][finite_enc, 3:7].astype(np.float64)
-    qdev = float(np.abs(np.linalg.norm(q, axis=1) - 1).max()) if q.size else 0.0
-    neg_w = bool(np.any(q[:, 3] < 0)) if q.size else False
-    st = FAIL if dev > th.rotation_orthonormal or qdev > th.pose_enc_quat_norm or neg_w else PASS
-    reason = f"max deviation {dev:.2e}, quaternion norm off by {qdev:.1e}" + (", w < 0" if neg_w else "")
-    checks["schema.rotations"].add(key, st, dev, reason if st == FAIL else "")
     return True
+
+
+def check_clips(clips: list, checks: dict, th):
+    """No NaN or inf where data is marked available, availability flags against the data, and rigid rotation
+    blocks, for clips that passed :func:`check_layout`, vectorised over the clips of each layout."""
+    for group in by_layout(clips):
+        _check_group(group, checks, th)
+
+
+def _check_group(clips: list, checks: dict, th):
+    meta = [c["meta"] for c in clips]
+    c = meta[0]["n_obs"] - 1
+    av = [m["available"] for m in meta]
+    pose = np.array([a["pose"] for a in av], bool)                      # (C, F)
+    rel_ok = np.ones_like(pose)
+    rel_ok[:, 1:] = pose[:, 1:] & pose[:, :-1]
+    cur_ok = pose & pose[:, c:c + 1]
+    rel, enc, Tc = stacked(clips, "rel_pose"), stacked(clips, "pose_enc"), stacked(clips, "T_cur_ego")
+    Tec = stacked(clips, "T_ego_cam")
+    finite_rel = np.isfinite(rel).all(axis=(2, 3))
+    finite_enc = np.isfinite(enc).all(axis=2)
+    finite_cur = np.isfinite(Tc).all(axis=(2, 3))
+    finite_K = np.isfinite(stacked(clips, "intrinsics")).all(axis=(1, 2, 3))
+    finite_Tec = np.isfinite(Tec).all(axis=(1, 2, 3))
+    traj = stacked(clips, "trajectory")
+    finite_traj, nan_traj = np.isfinite(traj).all(axis=(1, 2)), np.isnan(traj).all(axis=(1, 2))
+    es, valid = stacked(clips, "ego_status"), stacked(clips, "ego_status_valid")
+    finite_es = np.isfinite(es)
+    bad_rel = rel_ok & ~finite_rel
+    bad_pose = (bad_rel | (rel_ok & ~finite_enc)).any(1)
+    bad_cur = cur_ok & ~finite_cur
+    with np.errstate(invalid="ignore"):
+        dev = np.maximum(_rot_devs(Tec).max(1), np.maximum(np.where(rel_ok & finite_rel, _rot_devs(rel), 0).max(1),
+                                                           np.where(cur_ok & finite_cur, _rot_devs(Tc), 0).max(1)))
+    q = enc[..., 3:7].astype(np.float64)
+    qdev = np.where(finite_enc, np.abs(np.linalg.norm(np.where(finite_enc[..., None], q, 1), axis=2) - 1), 0).max(1)
+    neg_w = (finite_enc & (q[..., 3] < 0)).any(1)
+    for n, clip in enumerate(clips):
+        key, a = meta[n]["key"], av[n]
+        agents = clip["agents"]
+        n_agents = int(np.asarray(agents["track_ids"]).shape[0])
+        bad = []
+        if bad_pose[n]:
+            bad.append(f"rel_pose/pose_enc not finite at available frames {np.flatnonzero(bad_rel[n]).tolist()}")
+        if bad_cur[n].any():
+            bad.append(f"T_cur_ego not finite at available frames {np.flatnonzero(bad_cur[n]).tolist()}")
+        for name, fin in (("intrinsics", finite_K), ("T_ego_cam", finite_Tec)):
+            if not fin[n]:
+                bad.append(f"{name} not finite")
+        if a["trajectory"] and not finite_traj[n]:
+            bad.append("trajectory marked available but not finite")
+        if not finite_es[n][valid[n]].all():
+            bad.append("ego_status not finite where ego_status_valid")
+        if n_agents and not np.isfinite(agents["boxes"][agents["valid"]]).all():
+            bad.append("agent boxes not finite where valid")
+        checks["schema.finite"].add(key, FAIL if bad else PASS, reason="; ".join(bad))
+
+        flags = []
+        if np.any(~rel_ok[n, 1:] & finite_rel[n, 1:]):
+            flags.append("rel_pose finite where a pose is flagged unavailable")
+        if bool(a["trajectory"]) == bool(nan_traj[n]):
+            flags.append("available.trajectory disagrees with the trajectory's NaNs")
+        if not np.array_equal(valid[n], finite_es[n]):
+            flags.append("ego_status_valid disagrees with the NaNs of ego_status")
+        if bool(a["ego_status"]) != bool(finite_es[n, 0]):
+            flags.append("available.ego_status disagrees with ego_status[0]")
+        if not a["agents"] and n_agents:
+            flags.append("agents flagged unavailable but boxes are stored")
+        missing = [f"{k}{np.flatnonzero(~np.asarray(a[k], bool)).tolist()}" for k in ("image", "depth", "pose")
+                   if not all(a[k])]
+        if flags:
+            checks["schema.availability"].add(key, FAIL, reason="; ".join(flags))
+        elif missing:
+            checks["schema.availability"].add(key, WARN, reason="flagged unavailable: " + ", ".join(missing))
+        else:
+            checks["schema.availability"].add(key, PASS)
+
+        st = FAIL if dev[n] > th.rotation_orthonormal or qdev[n] > th.pose_enc_quat_norm or neg_w[n] else PASS
+        reason = f"max deviation {dev[n]:.2e}, quaternion norm off by {qdev[n]:.1e}" + (", w < 0" if neg_w[n] else "")
+        checks["schema.rotations"].add(key, st, float(dev[n]), reason if st == FAIL else "")
 
 
 def check_frame(item: str, image, depth, image_available: bool, depth_available: bool, hw, checks: dict,
