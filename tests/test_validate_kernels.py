@@ -25,9 +25,14 @@ def test_sparse_depth_lists_the_returns_and_counts_them_ahead_of_each_pixel():
     np.testing.assert_array_equal(sp.z, depth[v, u])
     H, W = depth.shape
     flat = (depth > 0).reshape(-1)
-    for r, c in ((0, 0), (5, 17), (H - 1, W - 1), (H - 1, W), (30, W)):
-        assert sp.before[r * W + c] == flat[: r * W + c].sum()
-    assert sp.first_at_or_after(np.array([H - 1]), np.array([W]))[0] == sp.size
+    for pad in (1, 20):
+        table, p = sp.before(pad)
+        assert p >= pad
+        for r, c in ((0, 0), (5, 17), (H - 1, W - 1), (H - 1, W), (30, W)):
+            assert table[(r + p) * W + c] == flat[: r * W + c].sum()
+        for r in range(-p, 0):  # padding rows: nothing above the image, everything below it
+            assert table[(r + p) * W] == 0 and table[(H - 1 - r + p) * W + W - 1] == sp.size
+    assert sp.first_at_or_after(np.array([H - 1, -1, H]), np.array([W, 0, 0])).tolist() == [sp.size, 0, sp.size]
 
 
 def test_sparse_windows_hold_exactly_the_returns_inside():

@@ -88,9 +88,8 @@ def depth_edges(depth, kind: str, th, sparse=None) -> tuple:
         dy_of = np.zeros(v.size, np.int64)
         for dy in (-1, 1):
             row = v + dy
-            ok = (row >= 0) & (row < H)
-            j = sp.first_at_or_after(np.where(ok, row, 0), u + 1)  # u + 1 = W: the row's end
-            ok &= j < v.size
+            j = sp.first_at_or_after(row, u + 1)  # u + 1 = W: the row's end
+            ok = j < v.size
             jj = np.where(ok, j, 0)
             dx = u[jj] - u
             ok &= (v[jj] == row) & (dx < best)

@@ -16,6 +16,8 @@ class SparseDepth:
         v, u: (N,) int64 rows and columns. z: (N,) float32 depths, ``depth[v, u]``. shape: (H, W).
     """
 
+    PAD = 16  # rows of padding the lookup table has at least (the warp target's windows reach 4 % of H)
+
     def __init__(self, depth):
         depth = np.asarray(depth)
         self.shape = H, W = depth.shape
@@ -29,19 +31,24 @@ class SparseDepth:
     def size(self) -> int:
         return int(self.z.size)
 
-    @property
-    def before(self) -> np.ndarray:
-        """(H W + 1,) int32: ``before[r * W + c]`` is the number of returns ahead of pixel (r, c) in row-major
-        order, i.e. the index of the first return at or after it (c = W: the end of row r)."""
-        if self._before is None:
-            out = np.empty(self._valid.size + 1, np.int32)
-            out[0] = 0
+    def before(self, pad: int = 1) -> tuple:
+        """(table, p) with p >= pad: ``table[(r + p) * W + c]`` (int32) is the number of returns ahead of pixel
+        (r, c) in row-major order, i.e. the index of the first return at or after it, for rows r from -p to
+        H - 1 + p (the rows off the image hold no returns, so lookups there need no mask) and c in 0..W (c = W:
+        the end of row r). Built once per frame for the largest pad asked (at least :attr:`PAD`)."""
+        if self._before is None or self._before[1] < pad:
+            p = max(pad, self.PAD)
+            H, W = self.shape
+            out = np.empty((H + 2 * p) * W + 1, np.int32)
+            out[:p * W + 1] = 0
             # into int32: numpy's bool -> int64 accumulate takes a slow casting loop (2.5 ms against 0.1 ms here)
-            np.cumsum(self._valid, dtype=np.int32, out=out[1:])
-            self._before = out
+            np.cumsum(self._valid, dtype=np.int32, out=out[p * W + 1:(p + H) * W + 1])
+            out[(p + H) * W + 1:] = self.size
+            self._before = out, p
         return self._before
 
     def first_at_or_after(self, rows, cols) -> np.ndarray:
-        """Index (int64) of the first return at or after pixels (rows, cols) in row-major order, for rows inside
-        the image and cols in 0..W; N where none follows."""
-        return self.before[rows * self.shape[1] + cols].astype(np.int64)
+        """Index (int64) of the first return at or after pixels (rows, cols) in row-major order, for rows from -1
+        to H and cols in 0..W; N where none follows."""
+        table, p = self.before(1)
+        return table[(rows + p) * self.shape[1] + cols].astype(np.int64)

@@ -44,7 +44,7 @@ class SparseTarget:
     with an affine function of (u, v) by least squares, which is exact for a planar surface (inverse depth is
     affine in the image for a plane), and the fit is evaluated at the sub-pixel query position. The returns of
     one window row form one contiguous run in row-major order, found by two lookups in
-    :attr:`SparseDepth.before`; a window holds ~10 returns, so its moments are summed over them directly,
+    :meth:`SparseDepth.before`; a window holds ~10 returns, so its moments are summed over them directly,
     centred on the query (well conditioned). A fit is refused where fewer than 6 pixels support it, where they
     do not span both image directions (one scan line), or where its RMS residual exceeds ``fit_rel`` of the
     value (the window straddles a depth step).
@@ -66,12 +66,10 @@ class SparseTarget:
     def _windows(self, pu, pv):
         """(indices (T,) of the returns in each query's window, query after query; counts (N,) per query)."""
         u0, u1 = np.clip(pu - self.rx, 0, self.W), np.clip(pu + self.rx + 1, 0, self.W)
-        r = pv[:, None] + np.arange(-self.ry, self.ry + 1)[None, :]  # (N, rows): every window row at once
-        inside = (r >= 0) & (r < self.H)
-        base = np.clip(r, 0, self.H - 1) * self.W
-        before = self.sparse.before
+        before, p = self.sparse.before(self.ry)  # padded: window rows off the image hold no returns
+        base = (pv[:, None] + (p + np.arange(-self.ry, self.ry + 1))[None, :]) * self.W  # (N, rows) at once
         lo = before[base + u0[:, None]]
-        cnt = np.where(inside, before[base + u1[:, None]] - lo, 0).ravel()
+        cnt = (before[base + u1[:, None]] - lo).ravel()
         lo = lo.ravel().astype(np.int64)
         # run k of cnt[k] returns starts at lo[k]: index = position in the output - output start + lo
         start = np.cumsum(cnt) - cnt
