@@ -117,8 +117,9 @@ class ChunkScanner:
         self._frames = _LRU(64)
         self._warps = _LRU(64)
         # member bytes by offset, already CRC-checked in this segment: overlapping clips share frames, whose
-        # members are then read and checked once
-        self._members = _LRU(512)
+        # members are then read and checked once. A clip adds ~4 entries (its newest frame's two, its own meta and
+        # npz), so 128 keep a frame through the 8-16 clips that hold it (~8 MB at 518 wide)
+        self._members = _LRU(128)
         self._pending = []  # decoded small fields of clips awaiting the batched per-clip checks
 
     # ------------------------------------------------------------------ integrity of one clip's bytes
