@@ -1,6 +1,6 @@
 """The validator's numerical kernels against plain computations: the sparse-depth returns, windows and
 planar fits, the sparse and dense depth-edge rules, the vectorised sub-grid peaks of the bootstrap, the fast 2-D
-nonzero, the frame schema's header shape, and the per-clip checks batched over clips."""
+nonzero, the frame schema of grey decodes, and the per-clip checks batched over clips."""
 
 import numpy as np
 import pytest
@@ -187,18 +187,25 @@ def test_mask_pixels_is_nonzero():
         assert all(g.dtype == np.int64 and np.array_equal(g, w) for g, w in zip(got, want))
 
 
-def test_frame_schema_reads_the_channel_count_from_the_jpeg_header():
+def test_frame_schema_takes_the_grey_decode_of_any_jpeg_of_the_right_size():
+    import cv2
+
+    from gwdata import clip as clipfmt
     from gwdata.validate import schema
     from gwdata.validate.catalog import new_checks
 
-    grey = np.full((20, 30), 7, np.uint8)
-    for shape, want in (((20, 30, 3), "pass"), ((20, 30, 1), "fail"), ((20, 31, 3), "fail")):
+    rng = np.random.default_rng(6)
+    colour = clipfmt.encode_jpeg_bgr(rng.integers(0, 255, (20, 30, 3), dtype=np.uint8))
+    grey_jpeg = cv2.imencode(".jpg", rng.integers(0, 255, (20, 30), dtype=np.uint8))[1].tobytes()
+    for data, hw, available, want in ((colour, (20, 30), True, "pass"), (grey_jpeg, (20, 30), True, "pass"),
+                                      (colour, (20, 31), True, "fail"), (colour, (20, 30), False, "fail")):
         checks = new_checks(thresholds_for("lidar"))
-        ok = schema.check_frame("f", grey, None, True, True, (20, 30), checks, image_shape=shape)
+        ok = schema.check_frame("f", clipfmt.decode_jpeg_grey(data), None, available, True, hw, checks)
         assert checks["schema.layout"].status == want and ok == (want == "pass")
-    checks = new_checks(thresholds_for("lidar"))
-    schema.check_frame("f", grey, None, False, True, (20, 30), checks, image_shape=(20, 30, 3))
-    assert checks["schema.layout"].status == "fail"  # flagged unavailable but not black
+        # the loader's colour decode of the same bytes: the same verdict
+        checks = new_checks(thresholds_for("lidar"))
+        schema.check_frame("f", clipfmt.decode_jpeg_bgr(data), None, available, True, hw, checks)
+        assert checks["schema.layout"].status == want
 
 
 def test_batched_clip_checks_give_each_clip_its_own_outcome(tiny_mix):

@@ -21,7 +21,6 @@ import cv2
 import numpy as np
 
 from .. import clip as clipfmt
-from .. import imaging
 from ..dataset import open_dataset
 from ..errors import GwdataError
 from ..shards import RangeReader
@@ -83,7 +82,6 @@ class _LRU(OrderedDict):
 
 class _Frame(NamedTuple):
     grey: np.ndarray            # (H, W) uint8, or None
-    image_shape: tuple          # (H, W, components) of the JPEG header, or None
     depth: np.ndarray           # (H, W) float32 metres, or None
     sparse: SparseDepth         # the returns of a sparse depth map, or None
     new: bool                   # first time seen (its per-frame checks run now)
@@ -169,7 +167,7 @@ class ChunkScanner:
         grey = clipfmt.decode_jpeg_grey(jpg) if jpg is not None else None
         depth = clipfmt.decode_depth_png(png) if png is not None else None
         sp = SparseDepth(depth) if depth is not None and self.kind != "dense" else None
-        f = _Frame(grey, imaging.jpeg_shape(jpg) if jpg is not None else None, depth, sp, True, key)
+        f = _Frame(grey, depth, sp, True, key)
         self._frames.put(key, f)
         return f
 
@@ -224,8 +222,7 @@ class ChunkScanner:
             image, depth = f.grey, f.depth
             item = f"{stream_key}/{meta['frame_tokens'][k]}"
             r.frames += 1
-            if not schema.check_frame(item, image, depth, av["image"][k], av["depth"][k], hw, checks,
-                                      image_shape=f.image_shape):
+            if not schema.check_frame(item, image, depth, av["image"][k], av["depth"][k], hw, checks):
                 continue
             if depth is not None:
                 values.check_depth(item, depth, th, checks, r.depth_hist, sparse=f.sparse)

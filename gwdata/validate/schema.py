@@ -193,18 +193,17 @@ def _check_group(clips: list, checks: dict, th):
         checks["schema.rotations"].add(key, st, float(dev[n]), reason if st == FAIL else "")
 
 
-def check_frame(item: str, image, depth, image_available: bool, depth_available: bool, hw, checks: dict,
-                image_shape=None):
+def check_frame(item: str, image, depth, image_available: bool, depth_available: bool, hw, checks: dict):
     """Schema of one stored frame: dtypes and shapes, zeros where unavailable, finite non-negative depth.
 
-    ``image``: the decoded (H, W, 3) uint8 image, or its grey decode (H, W) with ``image_shape`` the
-    (H, W, components) of the JPEG's frame header (the checks need no colour)."""
+    ``image``: the decoded (H, W, 3) uint8 image, or its grey decode (H, W) (the checks need no colour; a JPEG
+    decodes to the same size in either, and the loader's colour decode gives 3 channels whatever was stored)."""
     H, W = hw
     bad = []
     if image is not None:
-        shape = image.shape if image_shape is None else tuple(image_shape)
-        if image.dtype != np.uint8 or shape != (H, W, 3) or image.shape[:2] != (H, W):
-            bad.append(f"image {image.dtype} {shape}, expected uint8 {(H, W, 3)}")
+        want = (H, W) if image.ndim == 2 else (H, W, 3)
+        if image.dtype != np.uint8 or image.shape != want:
+            bad.append(f"image {image.dtype} {image.shape}, expected uint8 {want}")
         elif not image_available and image.any():
             bad.append("image flagged unavailable but not zero")
     if depth is not None:
