@@ -260,3 +260,26 @@ def test_batched_clip_checks_give_each_clip_its_own_outcome(tiny_mix):
     for name in ("geometry.chain_heading", "values.intrinsics", "schema.finite", "schema.availability",
                  "schema.rotations"):
         assert alone[name].counts["fail"] + alone[name].counts["warn"] > 0, name
+
+
+def test_scanner_batches_one_layout_at_a_time_so_clips_record_in_stored_order(tiny_mix):
+    import copy
+
+    from gwdata import clip as clipfmt
+    from gwdata import open_dataset
+    from gwdata.validate.scan import SMALL_FIELDS, ChunkScanner
+
+    folder = tiny_mix.datasets["openscene"]
+    ds = open_dataset(folder)
+    scanner = ChunkScanner(str(folder / "manifest.json"), "lidar")
+    keys = []
+    for i in range(len(ds)):
+        c = clipfmt.decode_clip(ds.read_members(i), fields=SMALL_FIELDS)
+        c["meta"] = copy.deepcopy(c["meta"])
+        c["meta"]["step_s"] *= 1 + 1e-9 * (i % 2)  # two layouts, interleaved
+        c["T_ego_cam"] = c["T_ego_cam"].copy()
+        c["T_ego_cam"][:, 2, 3] = 9.0  # every clip fails the camera height
+        keys.append(c["meta"]["key"])
+        scanner._queue(c)
+    scanner._flush()
+    assert [o[1] for o in scanner.checks["values.camera_mounting"].offenders] == keys

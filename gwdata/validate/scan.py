@@ -119,6 +119,7 @@ class ChunkScanner:
         # npz), so 128 keep a frame through the 8-16 clips that hold it (~8 MB at 518 wide)
         self._members = _LRU(128)
         self._pending = []  # decoded small fields of clips awaiting the batched per-clip checks
+        self._layout = None
 
     # ------------------------------------------------------------------ integrity of one clip's bytes
     def _headers(self, row: dict) -> list:
@@ -236,11 +237,19 @@ class ChunkScanner:
                 if acc is None:
                     acc = r.align[stream_key] = alignment.AlignmentAccumulator.empty(th)
                 acc.add(meta["frame_tokens"][k], scores, tscores, n, motion is not None)
-        self._pending.append(clip)  # the finite, rotation, value and chain checks run over many clips at once
-        if len(self._pending) >= self.BATCH:
-            self._flush()
+        self._queue(clip)
         self._warp_clip(clip, frames, key)
         r.check_s += time.process_time() - t1
+
+    def _queue(self, clip):
+        """Queue a clip for the finite, rotation, value and chain checks, which run over many clips at once. A
+        batch holds one layout, so each check records its clips in stored order."""
+        m = clip["meta"]
+        layout = (m["n_obs"], m["n_fut"], float(m["step_s"]), tuple(m["image_hw"]))
+        if self._pending and (layout != self._layout or len(self._pending) >= self.BATCH):
+            self._flush()
+        self._layout = layout
+        self._pending.append(clip)
 
     def _flush(self):
         if self._pending:
