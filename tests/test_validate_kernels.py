@@ -283,3 +283,32 @@ def test_scanner_batches_one_layout_at_a_time_so_clips_record_in_stored_order(ti
         scanner._queue(c)
     scanner._flush()
     assert [o[1] for o in scanner.checks["values.camera_mounting"].offenders] == keys
+
+
+def test_warp_without_co_visible_points_gives_no_residuals():
+    th = thresholds_for("lidar")
+    rng = np.random.default_rng(7)
+    depth = _sparse_depth(rng, 60, 90, 0.1)
+    K = np.array([[60.0, 0, 45], [0, 60, 30], [0, 0, 1]])
+    empty = np.zeros_like(depth)
+    behind = np.diag([1.0, 1, -1, 1])  # every point ends up behind the camera
+    for prev, rel in ((empty, np.eye(4)), (depth, behind)):
+        assert warp.warp_residuals(prev, K, depth, K, rel, "lidar", th).size == 0
+    assert warp.warp_residuals(depth, K, empty, K, np.eye(4), "lidar", th).size == 0  # no depth to meet
+    value, ok = warp.SparseTarget(depth, 0.02).interpolate(np.zeros(0), np.zeros(0))
+    assert value.shape == ok.shape == (0,)
+
+
+def test_sparse_fits_taken_in_query_chunks_equal_one_pass(monkeypatch):
+    rng = np.random.default_rng(8)
+    vv, uu = np.mgrid[0:60, 0:90]
+    depth = np.where(rng.random((60, 90)) < 0.4, 1.0 / (0.05 + 0.001 * uu + 0.002 * vv), 0).astype(np.float32)
+    depth[:, 60:] = _sparse_depth(rng, 60, 30, 0.4)  # refused fits too
+    t = warp.SparseTarget(depth, 0.02)
+    u, v = rng.uniform(0, 89, 400), rng.uniform(0, 59, 400)
+    whole = t.interpolate(u, v)
+    monkeypatch.setattr(warp.SparseTarget, "MAX_PAIRS", 37)  # a chunk per query or two
+    chunked = t.interpolate(u, v)
+    np.testing.assert_array_equal(chunked[1], whole[1])
+    np.testing.assert_array_equal(chunked[0], whole[0])
+    assert 50 < whole[1].sum() < 350

@@ -239,6 +239,9 @@ class ChunkScanner:
                 acc.add(meta["frame_tokens"][k], scores, tscores, n, motion is not None)
         self._queue(clip)
         self._warp_clip(clip, frames, key)
+        for f in frames:  # the returns' lookup tables are needed while a frame is new only
+            if f.sparse is not None:
+                f.sparse.release()
         r.check_s += time.process_time() - t1
 
     def _queue(self, clip):

@@ -21,8 +21,8 @@ class SparseDepth:
     def __init__(self, depth):
         depth = np.asarray(depth)
         self.shape = H, W = depth.shape
-        self._valid = (depth > 0).reshape(-1)
-        flat = np.flatnonzero(self._valid)
+        self._depth = depth
+        flat = np.flatnonzero(depth > 0)
         self.v, self.u = np.divmod(flat, W)
         self.z = depth.reshape(-1)[flat]
         self._before = None
@@ -42,10 +42,14 @@ class SparseDepth:
             out = np.empty((H + 2 * p) * W + 1, np.int32)
             out[:p * W + 1] = 0
             # into int32: numpy's bool -> int64 accumulate takes a slow casting loop (2.5 ms against 0.1 ms here)
-            np.cumsum(self._valid, dtype=np.int32, out=out[p * W + 1:(p + H) * W + 1])
+            np.cumsum((self._depth > 0).reshape(-1), dtype=np.int32, out=out[p * W + 1:(p + H) * W + 1])
             out[(p + H) * W + 1:] = self.size
             self._before = out, p
         return self._before
+
+    def release(self):
+        """Drop the lookup table (it is rebuilt if asked for again): a cached frame then costs its returns only."""
+        self._before = None
 
     def first_at_or_after(self, rows, cols) -> np.ndarray:
         """Index (int64) of the first return at or after pixels (rows, cols) in row-major order, for rows from -1

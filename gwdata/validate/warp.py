@@ -63,32 +63,60 @@ class SparseTarget:
         self.u, self.v = sp.u.astype(np.float64), sp.v.astype(np.float64)
         self.inv = 1.0 / sp.z.astype(np.float64)
 
-    def _windows(self, pu, pv):
-        """(indices (T,) of the returns in each query's window, query after query; counts (N,) per query)."""
+    # window returns gathered at once, about (9 float64 moments each: ~14 MB); more are taken query chunk by query
+    # chunk (near-dense depth of the sparse kind at native size reaches ~3000 returns per window)
+    MAX_PAIRS = 200_000
+
+    def _counts(self, pu, pv):
+        """(first return (N, rows) int64, returns (N, rows)) of every window row of each query."""
         u0, u1 = np.clip(pu - self.rx, 0, self.W), np.clip(pu + self.rx + 1, 0, self.W)
         before, p = self.sparse.before(self.ry)  # padded: window rows off the image hold no returns
         base = (pv[:, None] + (p + np.arange(-self.ry, self.ry + 1))[None, :]) * self.W  # (N, rows) at once
         lo = before[base + u0[:, None]]
-        cnt = (before[base + u1[:, None]] - lo).ravel()
-        lo = lo.ravel().astype(np.int64)
+        return lo.astype(np.int64), (before[base + u1[:, None]] - lo).astype(np.int64)
+
+    def _windows(self, pu, pv):
+        """(indices (T,) of the returns in each query's window, query after query; counts (N,) per query)."""
+        lo, cnt = self._counts(pu, pv)
+        return self._gather(lo.ravel(), cnt.ravel()), cnt.sum(1)
+
+    @staticmethod
+    def _gather(lo, cnt):
         # run k of cnt[k] returns starts at lo[k]: index = position in the output - output start + lo
         start = np.cumsum(cnt) - cnt
-        idx = np.arange(int(start[-1] + cnt[-1]) if cnt.size else 0) + np.repeat(lo - start, cnt)
-        return idx, cnt.reshape(pu.size, -1).sum(1)
+        return np.arange(int(cnt.sum())) + np.repeat(lo - start, cnt)
+
+    def _moments(self, u, v, lo, cnt):
+        """Sums (9, N) of du, dv, du^2, du dv, dv^2, i, i du, i dv, i^2 over each query's window returns (du, dv
+        centred on the query), for window runs ``lo``, ``cnt`` (N, rows)."""
+        N = u.size
+        n = cnt.sum(1)
+        S = np.zeros((9, N))
+        idx = self._gather(lo.ravel(), cnt.ravel())
+        if idx.size:
+            q = np.repeat(np.arange(N), n)
+            du, dv, iv = self.u[idx] - u[q], self.v[idx] - v[q], self.inv[idx]
+            terms = np.stack([du, dv, du * du, du * dv, dv * dv, iv, iv * du, iv * dv, iv * iv])
+            has = n > 0
+            S[:, has] = np.add.reduceat(terms, (np.cumsum(n) - n)[has], axis=1)
+        return S, n
 
     def interpolate(self, u, v):
         """Inverse depth at points (N,) and whether it is usable."""
-        N = np.size(u)
+        u, v = np.asarray(u, dtype=np.float64).reshape(-1), np.asarray(v, dtype=np.float64).reshape(-1)
+        N = u.size
+        if N == 0:
+            return np.zeros(0), np.zeros(0, bool)
         pu = np.clip(np.rint(u).astype(np.int64), 0, self.W - 1)
         pv = np.clip(np.rint(v).astype(np.int64), 0, self.H - 1)
-        idx, n = self._windows(pu, pv)
-        q = np.repeat(np.arange(N), n)
-        du, dv, iv = self.u[idx] - u[q], self.v[idx] - v[q], self.inv[idx]
-        has = n > 0
-        S = np.zeros((9, N))
-        if idx.size:
-            terms = np.stack([du, dv, du * du, du * dv, dv * dv, iv, iv * du, iv * dv, iv * iv])
-            S[:, has] = np.add.reduceat(terms, (np.cumsum(n) - n)[has], axis=1)
+        lo, cnt = self._counts(pu, pv)
+        per_query = cnt.sum(1)
+        # query chunks of about MAX_PAIRS window returns: a query joins the chunk its first return falls in
+        chunk = (np.cumsum(per_query) - per_query) // self.MAX_PAIRS
+        bounds = np.r_[0, np.flatnonzero(np.diff(chunk)) + 1, N]
+        parts = [self._moments(u[a:b], v[a:b], lo[a:b], cnt[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+        S = np.concatenate([p[0] for p in parts], axis=1)
+        n = np.concatenate([p[1] for p in parts])
         su, sv, suu, suv, svv, si, siu, siv, sii = S
         n = n.astype(np.float64)
         ok = n >= self.MIN_SUPPORT
