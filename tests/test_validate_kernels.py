@@ -312,3 +312,27 @@ def test_sparse_fits_taken_in_query_chunks_equal_one_pass(monkeypatch):
     np.testing.assert_array_equal(chunked[1], whole[1])
     np.testing.assert_array_equal(chunked[0], whole[0])
     assert 50 < whole[1].sum() < 350
+
+
+def test_a_vehicle_figure_that_cannot_be_computed_fails_instead_of_raising(tiny_mix):
+    import copy
+
+    from gwdata import clip as clipfmt
+    from gwdata import open_dataset
+    from gwdata.validate import values
+    from gwdata.validate.catalog import new_checks
+    from gwdata.validate.scan import SMALL_FIELDS
+
+    ds = open_dataset(tiny_mix.datasets["nuscenes"])
+    th = thresholds_for("lidar")
+    clips = [clipfmt.decode_clip(ds.read_members(i), fields=SMALL_FIELDS) for i in range(2)]
+    bad = copy.deepcopy(clips[0])
+    bad["meta"] = copy.deepcopy(bad["meta"])
+    bad["meta"]["key"] = "bad"
+    bad["meta"]["timestamps_us"][2] = None  # null in the JSON: NaN speed and yaw rate
+    checks = new_checks(th)
+    with np.errstate(all="ignore"):
+        values.check_clips([clips[0], bad, clips[1]], th, checks)
+    c = checks["values.vehicle_limits"]
+    assert c.counts["fail"] == 1 and [o[1] for o in c.offenders] == ["bad"]
+    assert "nan" in c.offenders[0][2]

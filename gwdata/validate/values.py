@@ -163,8 +163,12 @@ def _check_group(clips: list, th, checks: dict):
             if ev[c, i]:
                 shares.append((abs(es[c, i]) / lim, name, float(es[c, i]), lim))
         if shares:
-            share = max(s[0] for s in shares)
-            worst = max(f"{name} {val:.3g} (limit {lim:.3g})" for s, name, val, lim in shares if s == share)
+            nan = [x for x in shares if np.isnan(x[0])]
+            if nan:  # a figure that cannot be computed (repeated timestamps, NaN) is the worst: a fail
+                share, worst = nan[0][0], "{1} {2:.3g} (limit {3:.3g})".format(*nan[0])
+            else:
+                share = max(x[0] for x in shares)
+                worst = max(f"{name} {val:.3g} (limit {lim:.3g})" for s, name, val, lim in shares if s == share)
             checks["values.vehicle_limits"].add(key, status_of(share, 1.0, "max", th.near_threshold), share, worst)
 
     # camera mounting: upright, plausible height above the ego origin
