@@ -118,12 +118,14 @@ class ClipDataset:
         for j in range(self._row_start[i], self._row_start[i + 1]):
             code = self._name_codes[j]
             if wanted[code]:
-                off, size = int(self._offsets[j]), int(self._sizes[j])
-                data = _shared.get(off) if _shared is not None else None
+                off, size, crc = int(self._offsets[j]), int(self._sizes[j]), int(self._crc[j])
+                # bytes already checked against this very entry (offset, size and CRC: a clip whose index entry
+                # disagrees with another's is read and checked on its own)
+                data = _shared.get((off, size, crc)) if _shared is not None else None
                 if data is None:
-                    data = self._checked(path, i, self._vocab[code], off, size, int(self._crc[j]))
+                    data = self._checked(path, i, self._vocab[code], off, size, crc)
                     if _shared is not None:
-                        _shared[off] = data
+                        _shared[(off, size, crc)] = data
                 out[self._vocab[code]] = data
         return out
 

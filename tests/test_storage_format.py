@@ -139,6 +139,24 @@ def test_a_flipped_byte_in_any_member_is_refused(tmp_path, member):
     assert len(mf.verify_checksums(ds.manifest)) == 1  # whole-shard sha256 still catches it
 
 
+def test_shared_member_bytes_are_reused_only_for_the_same_index_entry(tmp_path):
+    """Overlapping clips may reuse member bytes already CRC-checked (read_members' shared map), but only where
+    their index entry is the same: a clip whose entry names another CRC for the same bytes is checked itself."""
+    _write(tmp_path / "ds", chain_clips(L=10))
+    ds = gwdata.open_dataset(tmp_path / "ds")
+    shared = {}
+    ds.read_members(0, _shared=shared)
+    before = len(shared)
+    assert ds.read_members(1, _shared=shared) == ds.read_members(1)
+    assert len(shared) - before < F  # clip 1's shared frames came from the map
+    row = ds.index.slice(1, 1).to_pylist()[0]
+    j = ds._row_start[1] + row["member_names"].index("f0.jpg")  # clip 1's frame 0 is clip 0's frame 1
+    ds._crc = ds._crc.copy()
+    ds._crc[j] ^= 1
+    with pytest.raises(GwdataError, match="f0.jpg fails its CRC32 check"):
+        ds.read_members(1, _shared=shared)
+
+
 def test_segment_meta_is_checked_too(tmp_path):
     _write(tmp_path, chain_clips(L=10))
     ds = gwdata.open_dataset(tmp_path)
