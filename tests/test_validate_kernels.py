@@ -336,3 +336,31 @@ def test_a_vehicle_figure_that_cannot_be_computed_fails_instead_of_raising(tiny_
     c = checks["values.vehicle_limits"]
     assert c.counts["fail"] == 1 and [o[1] for o in c.offenders] == ["bad"]
     assert "nan" in c.offenders[0][2]
+
+
+def test_frames_of_a_clip_with_a_broken_layout_are_checked_with_the_next_clip(tmp_path):
+    """Frames are decoded once, but their per-frame checks wait for a clip holding them whose layout is intact."""
+    import json
+
+    from gwdata import clip as clipfmt
+    from gwdata import manifest as mf
+    from gwdata.validate import validate
+    from tests.clipfactory import make_clip
+
+    F, L, hw = 8, 10, (28, 42)
+    base = make_clip(key="x", hw=hw)
+    rng = np.random.default_rng(9)
+    jpegs = [clipfmt.encode_jpeg(base["images"][i % F]) for i in range(L)]
+    pngs = [clipfmt.encode_depth_png(np.round(rng.uniform(2, 80, hw), 1)) for _ in range(L)]
+    w = mf.DatasetWriter(tmp_path / "ds", {"source": "toy", "split": "train"}, prefix="toy-train")
+    for a in range(L - F + 1):
+        meta = json.loads(json.dumps(base["meta"]))
+        meta.update(key=f"s0_c{a:03d}", current_token=f"t{a + 3}", frame_tokens=[f"t{a + i}" for i in range(F)],
+                    timestamps_us=[1_000_000 + 500_000 * (a + i) for i in range(F)])
+        if a == 0:
+            meta["depth_kind"] = "laser"  # a broken layout: no check runs on this clip
+        w.add_encoded(clipfmt.assemble_members(meta, base, jpegs[a:a + F], pngs[a:a + F]))
+    w.close()
+    r = validate(tmp_path / "ds", workers=1, progress=False).sources[0].result
+    assert r.checks["schema.layout"].counts["fail"] == 1
+    assert sum(r.checks["values.depth_density"].counts.values()) == L - 1  # frames 1..9: all but clip 0's first

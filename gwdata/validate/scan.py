@@ -84,7 +84,6 @@ class _Frame(NamedTuple):
     grey: np.ndarray            # (H, W) uint8, or None
     depth: np.ndarray           # (H, W) float32 metres, or None
     sparse: SparseDepth         # the returns of a sparse depth map, or None
-    new: bool                   # first time seen (its per-frame checks run now)
     key: tuple                  # (segment, segment frame, token)
 
 
@@ -113,6 +112,8 @@ class ChunkScanner:
         self._segment = None
         self._headers_ok = set()
         self._frames = _LRU(64)
+        # frames whose per-frame checks ran (in the first clip holding them that passed the layout check)
+        self._checked = _LRU(64)
         self._warps = _LRU(64)
         # member bytes by offset, already CRC-checked in this segment: overlapping clips share frames, whose
         # members are then read and checked once. A clip adds ~4 entries (its newest frame's two, its own meta and
@@ -162,13 +163,13 @@ class ChunkScanner:
         key = (meta.get("segment"), int(meta.get("segment_start", 0)) + i, meta["frame_tokens"][i])
         hit = self._frames.get(key)
         if hit is not None:
-            return hit._replace(new=False)
+            return hit
         jpg = members.get(clipfmt.image_member(i))
         png = members.get(clipfmt.depth_member(i))
         grey = clipfmt.decode_jpeg_grey(jpg) if jpg is not None else None
         depth = clipfmt.decode_depth_png(png) if png is not None else None
         sp = SparseDepth(depth) if depth is not None and self.kind != "dense" else None
-        f = _Frame(grey, depth, sp, True, key)
+        f = _Frame(grey, depth, sp, key)
         self._frames.put(key, f)
         return f
 
@@ -188,6 +189,7 @@ class ChunkScanner:
             self._segment = row["segment"]
             self._headers_ok.clear()
             self._frames.clear()
+            self._checked.clear()
             self._warps.clear()
             self._members.clear()
         members = self._read(i, row)
@@ -218,8 +220,9 @@ class ChunkScanner:
         key = meta["key"]
         stream_key = f"{meta['scene']}/{meta['camera']}"
         for k, f in enumerate(frames):
-            if not f.new:
+            if f.key in self._checked:  # its per-frame checks ran for an earlier clip holding it
                 continue
+            self._checked.put(f.key, True)
             image, depth = f.grey, f.depth
             item = f"{stream_key}/{meta['frame_tokens'][k]}"
             r.frames += 1
@@ -239,7 +242,7 @@ class ChunkScanner:
                 acc.add(meta["frame_tokens"][k], scores, tscores, n, motion is not None)
         self._queue(clip)
         self._warp_clip(clip, frames, key)
-        for f in frames:  # the returns' lookup tables are needed while a frame is new only
+        for f in frames:  # the returns' lookup tables are needed in the clip that checks a frame only
             if f.sparse is not None:
                 f.sparse.release()
         r.check_s += time.process_time() - t1
