@@ -42,7 +42,8 @@ def test_sparse_windows_hold_exactly_the_returns_inside():
     t = warp.SparseTarget(depth, 0.02)
     pu = np.r_[rng.integers(0, W, 200), 0, W - 1, 0, W - 1]
     pv = np.r_[rng.integers(0, H, 200), 0, H - 1, H - 1, 0]  # windows cut by every border
-    idx, n = t._windows(pu, pv)
+    lo, cnt = t._counts(pu, pv)
+    idx, n = t._gather(lo.ravel(), cnt.ravel()), cnt.sum(1)
     assert idx.size == n.sum()
     got = np.split(idx, np.cumsum(n)[:-1])
     for k in range(pu.size):

@@ -22,11 +22,6 @@ from .findings import FAIL, PASS, WARN, status_of
 TRAJECTORY_STEP_S = 0.5
 
 
-def check_clip(clip: dict, th, checks: dict):
-    """The chain checks of one clip (:func:`check_clips` of one)."""
-    check_clips([clip], th, checks)
-
-
 def check_clips(clips: list, th, checks: dict):
     """The chain checks of each clip (decoded small fields that passed the schema checks), vectorised over the
     clips of each layout."""

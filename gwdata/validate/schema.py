@@ -1,8 +1,9 @@
 """Level 2, schema: keys, dtypes and shapes of the clip format; availability flags against the data; no NaN or
 inf where data is marked available; rotation blocks orthonormal with det +1.
 
-Per clip (:func:`check_clip`, the small arrays and the meta) and per stored frame (:func:`check_frame`, once per
-frame however many clips share it).
+Per clip: the layout first, one clip at a time (:func:`check_layout`: a broken one stops every later check), then
+the rest over many clips at once (:func:`check_clips`); per stored frame (:func:`check_frame`, once per frame
+however many clips share it).
 """
 
 from __future__ import annotations
@@ -72,15 +73,6 @@ def _rot_devs(T) -> np.ndarray:
            b[..., 2] * c[..., 0]) + a[..., 2] * (b[..., 0] * c[..., 1] - b[..., 1] * c[..., 0]))
     row = np.abs(T[..., 3, :] - np.array([0, 0, 0, 1.0])).max(axis=-1)
     return np.maximum(np.maximum(orth, np.abs(det - 1)), row)
-
-
-def check_clip(clip: dict, checks: dict, th) -> bool:
-    """Schema checks of one clip (:func:`check_layout`, then :func:`check_clips`); False when the layout is too
-    broken for the value and geometry checks to run on it."""
-    if not check_layout(clip, checks):
-        return False
-    check_clips([clip], checks, th)
-    return True
 
 
 def check_layout(clip: dict, checks: dict) -> bool:

@@ -45,11 +45,6 @@ def check_depth(item: str, depth, th, checks: dict, hist=None, sparse=None):
                                                       f"min >= {th.depth_min_m} m)")
 
 
-def check_clip(clip: dict, th, checks: dict):
-    """The per-clip value checks of one clip (:func:`check_clips` of one)."""
-    check_clips([clip], th, checks)
-
-
 def check_clips(clips: list, th, checks: dict):
     """Intrinsics, pose_enc against rel_pose, timestamps, vehicle limits and camera mounting of each clip (decoded
     small fields that passed the schema checks), vectorised over the clips of each layout: numpy's per-call cost,

@@ -75,11 +75,6 @@ class SparseTarget:
         lo = before[base + u0[:, None]]
         return lo.astype(np.int64), (before[base + u1[:, None]] - lo).astype(np.int64)
 
-    def _windows(self, pu, pv):
-        """(indices (T,) of the returns in each query's window, query after query; counts (N,) per query)."""
-        lo, cnt = self._counts(pu, pv)
-        return self._gather(lo.ravel(), cnt.ravel()), cnt.sum(1)
-
     @staticmethod
     def _gather(lo, cnt):
         # run k of cnt[k] returns starts at lo[k]: index = position in the output - output start + lo
