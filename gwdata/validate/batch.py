@@ -8,12 +8,16 @@ import numpy as np
 from .findings import FAIL, PASS, status_of
 
 
+def layout_of(meta: dict) -> tuple:
+    """(n_obs, n_fut, step_s, image_hw) of a clip: clips of one layout stack into one array per field."""
+    return meta["n_obs"], meta["n_fut"], float(meta["step_s"]), tuple(meta["image_hw"])
+
+
 def by_layout(clips: list) -> list:
-    """The clips grouped by (n_obs, n_fut, step_s, image_hw), each group in the given order."""
+    """The clips grouped by :func:`layout_of`, each group in the given order."""
     groups = {}
     for c in clips:
-        m = c["meta"]
-        groups.setdefault((m["n_obs"], m["n_fut"], float(m["step_s"]), tuple(m["image_hw"])), []).append(c)
+        groups.setdefault(layout_of(c["meta"]), []).append(c)
     return list(groups.values())
 
 

@@ -25,6 +25,7 @@ from ..dataset import open_dataset
 from ..errors import GwdataError
 from ..shards import RangeReader
 from . import alignment, chain, integrity, schema, values, warp
+from .batch import layout_of
 from .catalog import new_checks
 from .findings import FAIL, PASS, Histogram, status_of
 from .sparse import SparseDepth
@@ -115,8 +116,8 @@ class ChunkScanner:
         # frames whose per-frame checks ran (in the first clip holding them that passed the layout check)
         self._checked = _LRU(64)
         self._warps = _LRU(64)
-        # member bytes by offset, already CRC-checked in this segment: overlapping clips share frames, whose
-        # members are then read and checked once. A clip adds ~4 entries (its newest frame's two, its own meta and
+        # member bytes already CRC-checked in this segment, by index entry (offset, size, CRC): overlapping clips
+        # share frames, whose members are then read and checked once. A clip adds ~4 entries (its newest frame's two, its own meta and
         # npz), so 128 keep a frame through the 8-16 clips that hold it (~8 MB at 518 wide)
         self._members = _LRU(128)
         self._pending = []  # decoded small fields of clips awaiting the batched per-clip checks
@@ -250,8 +251,7 @@ class ChunkScanner:
     def _queue(self, clip):
         """Queue a clip for the finite, rotation, value and chain checks, which run over many clips at once. A
         batch holds one layout, so each check records its clips in stored order."""
-        m = clip["meta"]
-        layout = (m["n_obs"], m["n_fut"], float(m["step_s"]), tuple(m["image_hw"]))
+        layout = layout_of(clip["meta"])
         if self._pending and (layout != self._layout or len(self._pending) >= self.BATCH):
             self._flush()
         self._layout = layout

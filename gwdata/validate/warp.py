@@ -51,6 +51,9 @@ class SparseTarget:
     """
 
     MIN_SUPPORT = 6
+    # window returns gathered at once, about (9 float64 moments each: ~14 MB); more are taken query chunk by query
+    # chunk (near-dense depth of the sparse kind at native size reaches ~3000 returns per window)
+    MAX_PAIRS = 200_000
 
     def __init__(self, depth, fit_rel: float):
         """``depth``: (H, W) float32 metres (0 = unknown) or its :class:`SparseDepth`."""
@@ -62,10 +65,6 @@ class SparseTarget:
         self.sparse = sp
         self.u, self.v = sp.u.astype(np.float64), sp.v.astype(np.float64)
         self.inv = 1.0 / sp.z.astype(np.float64)
-
-    # window returns gathered at once, about (9 float64 moments each: ~14 MB); more are taken query chunk by query
-    # chunk (near-dense depth of the sparse kind at native size reaches ~3000 returns per window)
-    MAX_PAIRS = 200_000
 
     def _counts(self, pu, pv):
         """(first return (N, rows) int64, returns (N, rows)) of every window row of each query."""
