@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import struct
 import zlib
 
@@ -63,6 +64,15 @@ def image_member(i: int) -> str:
 
 def depth_member(i: int) -> str:
     return f"f{i}.depth.png"
+
+
+_FRAME_MEMBER = re.compile(r"^f(\d+)\.(?:jpg|depth\.png)$")
+
+
+def frame_index(name: str):
+    """The frame index of a frame member name (``f3.jpg``, ``f3.depth.png`` -> 3); None for other members."""
+    m = _FRAME_MEMBER.match(name)
+    return int(m.group(1)) if m else None
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -442,3 +452,19 @@ def decode_clip(members: dict, fields=None, frames=None, cache=None) -> dict:
                     pts[j] = geometry.unproject_depth(depth_of(i), K)
             out["points"] = pts
     return {k: out[k] for k in CLIP_KEYS if k in out}
+
+
+def undecodable_member(members: dict):
+    """The name of the first of a clip's raw members that does not decode on its own (None when each does):
+    names the damaged member after :func:`decode_clip` failed."""
+    decoders = (("meta.json", json.loads), ("geom.npz", decode_npz), (".depth.png", decode_depth_png),
+                (".jpg", decode_jpeg))
+    for suffix, fn in decoders:
+        for name, data in members.items():
+            if name.endswith(suffix):
+                try:
+                    fn(data)
+                except Exception:  # noqa: BLE001 - any failure locates the member; decode_clip said why
+                    return name
+    return None
+

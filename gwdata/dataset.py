@@ -18,9 +18,9 @@ import numpy as np
 import pyarrow.compute as pc
 
 from . import clip as clipfmt
-from .errors import GwdataError
+from .errors import CorruptClip, GwdataError
 from .manifest import load_index, load_manifest
-from .segment import SEGMENT_MEMBER
+from .segment import SEGMENT_MEMBER, clip_member
 from .shards import RangeReader
 
 
@@ -103,9 +103,36 @@ class ClipDataset:
     def _checked(self, path: str, i: int, name: str, offset: int, size: int, crc: int) -> bytes:
         data = self._reader.read(path, offset, size)
         if zlib.crc32(data) != crc:
-            raise GwdataError(f"clip {self.keys[i]}: member {name} fails its CRC32 check (the shard is corrupt); "
-                              f"run gwdata manifest verify {self.folder}", path)
+            raise self._corrupt(i, name, "fails its CRC32 check (the shard is corrupt)")
         return data
+
+    def tar_member(self, i: int, name: str) -> tuple:
+        """(the member's name inside the tar, the clip's frame index or None) of clip ``i``'s member ``name``
+        (a clip-local name such as ``f2.jpg``, or ``segment.json``): what a user finds with ``tar tf``."""
+        seg = self.index.column("segment")[i].as_py()
+        if name == SEGMENT_MEMBER:
+            return f"{seg}.{name}", None
+        frame = clipfmt.frame_index(name)
+        if frame is not None:
+            a = int(self.index.column("segment_start")[i].as_py())
+            stored = clipfmt.image_member(a + frame) if name.endswith(".jpg") else clipfmt.depth_member(a + frame)
+            return f"{seg}.{stored}", frame
+        # a clip's own members are c<n>.*, n its place among the clips of its segment (contiguous index rows)
+        col, code, first = self.index.column("segment"), self._shard_codes[i], i
+        while first > 0 and self._shard_codes[first - 1] == code and col[first - 1].as_py() == seg:
+            first -= 1
+        return f"{seg}.{clip_member(i - first, name)}", None
+
+    def _corrupt(self, i: int, name, reason: str) -> CorruptClip:
+        """The one-line error for clip ``i`` whose member ``name`` (clip-local; None: not located) is damaged."""
+        path = self._shard_paths[self._shard_codes[i]]
+        if name is None:
+            member, frame, where = None, None, ""
+        else:
+            member, frame = self.tar_member(i, name)
+            where = (f" frame {frame}" if frame is not None else "") + f": tar member {member}"
+        return CorruptClip(f"clip {self.keys[i]}{where} {reason}; run gwdata manifest verify {self.folder}", path,
+                           clip=self.keys[i], member=member, frame=frame, reason=reason)
 
     def read_members(self, i: int, _wanted=None, _shared=None) -> dict:
         """Raw bytes of the members clip ``i``'s decode needs, keyed by the clip's member names, each one
@@ -133,9 +160,8 @@ class ClipDataset:
         try:
             return clipfmt.decode_clip(members, fields=self.fields, frames=self.frames, cache=cache)
         except (ValueError, KeyError, OSError, zipfile.BadZipFile, cv2.error) as e:
-            raise GwdataError(f"clip {self.keys[i]} cannot be decoded ({type(e).__name__}: {e}); "
-                              f"run gwdata manifest verify {self.folder}",
-                              self._shard_paths[self._shard_codes[i]]) from None
+            raise self._corrupt(i, clipfmt.undecodable_member(members),
+                                f"cannot be decoded ({type(e).__name__}: {' '.join(str(e).split())})") from None
 
     def __getitem__(self, i: int) -> dict:
         i = int(i)

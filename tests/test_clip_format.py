@@ -160,8 +160,9 @@ def test_corrupt_member_names_shard_and_clip(tmp_path):
     off = row["member_offsets"][j]
     data[off:off + 64] = b"\0" * 64  # destroy the JPEG header
     shard.write_bytes(bytes(data))
-    with pytest.raises(GwdataError, match=r"toy-train-000000\.tar: clip toy_00001: member f2\.jpg fails its "
-                                          r"CRC32 check .*run gwdata manifest verify"):
+    with pytest.raises(GwdataError, match=r"toy-train-000000\.tar: clip toy_00001 frame 2: tar member "
+                                          r"seg_toy_00001\.f2\.jpg fails its CRC32 check .*run gwdata manifest "
+                                          r"verify"):
         gwdata.open_dataset(tmp_path)[1]
 
 

@@ -3,6 +3,7 @@ manifest, and the v1 refusal."""
 
 import json
 import shutil
+import tarfile
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -133,7 +134,16 @@ def test_a_flipped_byte_in_any_member_is_refused(tmp_path, member):
         ds[1]
     msg = str(e.value)
     assert "\n" not in msg and row["shard"].split("/")[1] in msg and f"clip {row['key']}" in msg
-    assert f"member {member} fails its CRC32 check" in msg and "gwdata manifest verify" in msg
+    # the member is named as it is in the tar (the one whose data holds the flipped byte), with its frame
+    with tarfile.open(tmp_path / "ds" / row["shard"]) as tf:
+        in_tar = {m.offset_data: m.name for m in tf}[row["member_offsets"][j]]
+    assert f"tar member {in_tar} fails its CRC32 check" in msg and "gwdata manifest verify" in msg
+    assert in_tar != f"{row['segment']}.{member}"  # clip 1 of the segment: not its clip-local name
+    frame = int(member[1]) if member.startswith("f") else None
+    assert e.value.record == {"shard": str(tmp_path / "ds" / row["shard"]), "member": in_tar,
+                              "clip": row["key"], "frame": frame, "reason": "fails its CRC32 check (the shard is "
+                                                                            "corrupt)"}
+    assert (f"clip {row['key']} frame {frame}:" in msg) == (frame is not None)
     with pytest.raises(GwdataError, match="CRC32"):
         next(s for s in ds.iter_segments())
     assert len(mf.verify_checksums(ds.manifest)) == 1  # whole-shard sha256 still catches it
@@ -153,7 +163,7 @@ def test_shared_member_bytes_are_reused_only_for_the_same_index_entry(tmp_path):
     j = ds._row_start[1] + row["member_names"].index("f0.jpg")  # clip 1's frame 0 is clip 0's frame 1
     ds._crc = ds._crc.copy()
     ds._crc[j] ^= 1
-    with pytest.raises(GwdataError, match="f0.jpg fails its CRC32 check"):
+    with pytest.raises(GwdataError, match=r"frame 0: tar member \S+\.f1\.jpg fails its CRC32 check"):
         ds.read_members(1, _shared=shared)
 
 
@@ -162,7 +172,7 @@ def test_segment_meta_is_checked_too(tmp_path):
     ds = gwdata.open_dataset(tmp_path)
     row = ds.index.slice(0, 1).to_pylist()[0]
     _flip(tmp_path / row["shard"], row["segment_offset"] + 3)
-    with pytest.raises(GwdataError, match=f"member {SEGMENT_MEMBER} fails its CRC32"):
+    with pytest.raises(GwdataError, match=f"tar member {row['segment']}.{SEGMENT_MEMBER} fails its CRC32"):
         next(gwdata.open_dataset(tmp_path).iter_segments())
 
 
