@@ -21,9 +21,11 @@ A clip's member names as the clip decoder sees them (``meta.json``, ``geom.npz``
 from __future__ import annotations
 
 import json
+import zlib
 from dataclasses import dataclass, field
 
 from . import clip as clipfmt
+from .errors import CorruptClip, GwdataError
 
 SEGMENT_MEMBER = "segment.json"
 MAX_SEGMENT_FRAMES = 128  # decoded, a 518x294 segment is ~140 MB; overlap costs (F-1)/128 of a long chain
@@ -192,18 +194,112 @@ def is_segment_sample(sample: dict) -> bool:
     return SEGMENT_MEMBER in sample
 
 
-def expand_segment(sample: dict, fields=None, frames=None):
+def _refuse_decoded(sample: dict) -> None:
+    for name, value in sample.items():
+        if not name.startswith("__") and not isinstance(value, (bytes, bytearray, memoryview)):
+            raise GwdataError(f"sample {sample.get('__key__')!r}: member {name} was already decoded by webdataset "
+                              f"(a {type(value).__name__}); give expand_segment the raw samples, with no .decode() "
+                              "before it: decode(\"rgb8\") turns each 16-bit depth PNG (1/256 m) into an 8-bit "
+                              "(H, W, 3) image, destroying the depth", sample.get("__url__"))
+
+
+class _IndexCRCs:
+    """The CRC32 a dataset's index stores for every tar member of a segment, looked up by the sample's key."""
+
+    def __init__(self, ds):
+        self.ds = ds
+        self.rows = {}  # segment key -> [(shard basename, first row, end row)]
+        segs = ds.index.column("segment").to_pylist()
+        i, n = 0, len(segs)
+        while i < n:
+            end = i + 1
+            while end < n and segs[end] == segs[i] and ds._shard_codes[end] == ds._shard_codes[i]:
+                end += 1
+            shard = ds._shard_names[ds._shard_codes[i]].rsplit("/", 1)[-1]
+            self.rows.setdefault(segs[i], []).append((shard, i, end))
+            i = end
+
+    def expected(self, key: str, url) -> dict:
+        """{tar member name after the key: (crc32, clip key, clip frame or None)} of one segment."""
+        found = self.rows.get(key)
+        if not found:
+            raise GwdataError(f"sample {key!r} is not a segment of {self.ds} (its index has no such key): "
+                              "pass the index of the dataset these shards belong to", url)
+        if len(found) > 1 and url is not None:
+            found = [f for f in found if str(url).rsplit("/", 1)[-1] == f[0]] or found
+        _, first, end = found[0]
+        ds = self.ds
+        out = {SEGMENT_MEMBER: (int(ds.index.column("segment_crc32")[first].as_py()), None, None)}
+        for k in range(first, end):
+            for j in range(ds._row_start[k], ds._row_start[k + 1]):
+                stored, frame = ds.tar_member(k, ds._vocab[ds._name_codes[j]])
+                out.setdefault(stored.split(".", 1)[1], (int(ds._crc[j]), ds.keys[k], frame))
+        return out
+
+    def check(self, sample: dict) -> None:
+        key, url = sample.get("__key__"), sample.get("__url__")
+        for name, (crc, clip, frame) in self.expected(key, url).items():
+            data = sample.get(name)
+            reason = ("is missing from the sample" if data is None else
+                      "fails its CRC32 check against the index (the shard is corrupt)"
+                      if zlib.crc32(data) != crc else None)
+            if reason is not None:
+                where = f"clip {clip}" + (f" frame {frame}" if frame is not None else "") if clip else \
+                    f"segment {key}"
+                raise CorruptClip(f"{where}: tar member {key}.{name} {reason}", url, clip=clip or key,
+                                  member=f"{key}.{name}", frame=frame, reason=reason)
+
+
+def _index_of(index) -> _IndexCRCs:
+    from .dataset import ClipDataset, open_dataset
+
+    ds = index if isinstance(index, ClipDataset) else open_dataset(index, fields=["meta"])
+    crcs = getattr(ds, "_segment_crcs", None)
+    if crcs is None:
+        crcs = ds._segment_crcs = _IndexCRCs(ds)
+    return crcs
+
+
+def expand_segment(sample: dict, fields=None, frames=None, index=None):
     """Yield the clip dicts of one plain ``webdataset.WebDataset`` sample (a segment), in stored order.
 
-    Each frame's image and depth is decoded once however many clips hold it. ``fields``/``frames`` as in
-    :func:`gwdata.open_dataset`. The clips equal ``open_dataset(...)[i]`` for the same fields (no CRC check
-    here: plain webdataset reads the tar sequentially; ``gwdata manifest verify`` checks whole shards).
+    Args:
+        sample: a raw sample (member bytes, as ``wds.WebDataset(...)`` yields it before any ``.decode()``; an
+            already-decoded sample is refused: ``decode("rgb8")`` would have turned the 16-bit depth PNGs into
+            8-bit images).
+        fields, frames: as in :func:`gwdata.open_dataset`.
+        index: the dataset the shards belong to (``gwdata.open_dataset(folder)``, or its folder). Given, every
+            member of the sample is checked against the CRC32 its index stores before anything is decoded, and a
+            mismatch raises :class:`gwdata.errors.CorruptClip` naming the tar member, the clip and its frame.
+            Without it nothing is checked (``gwdata manifest verify`` checks whole shards).
+    Depth decodes to float32 metres, the geometry npz without pickles, the meta JSON to a dict; each frame is
+    decoded once however many clips hold it. The clips equal ``open_dataset(...)[i]`` for the same fields.
     """
+    _refuse_decoded(sample)
     if not is_segment_sample(sample):
         raise ValueError(f"sample {sample.get('__key__')!r} has no {SEGMENT_MEMBER}: not a gwdata.clip/2 segment "
                          "(a gwdata.clip/1 dataset must be reconverted)")
+    if index is not None:
+        _index_of(index).check(sample)
     seg_meta = json.loads(sample[SEGMENT_MEMBER])
     cache = {}
     for n in range(len(seg_meta["clips"])):
-        members = {local: sample[stored] for local, stored in clip_member_map(seg_meta, n).items()}
+        members = {local: bytes(sample[stored]) for local, stored in clip_member_map(seg_meta, n).items()}
         yield clipfmt.decode_clip(members, fields=fields, frames=frames, cache=cache)
+
+
+def expand_segments(index, fields=None, frames=None):
+    """The webdataset pipeline stage of :func:`expand_segment`, CRC-checked against ``index``::
+
+        ds = gwdata.open_dataset(folder)
+        clips = wds.WebDataset(ds.shard_paths(), shardshuffle=False).compose(expand_segments(ds))
+
+    Returns a function from an iterator of raw samples to an iterator of clip dicts.
+    """
+    ds = _index_of(index).ds  # opened once (a wrong path fails here, before the pipeline runs)
+
+    def stage(samples):
+        for sample in samples:
+            yield from expand_segment(sample, fields=fields, frames=frames, index=ds)
+
+    return stage

@@ -261,3 +261,58 @@ def test_merge_streams_the_indexes(tmp_path):
     shutil.rmtree(tmp_path / "p1")
     with pytest.raises(GwdataError, match="p1"):
         gwdata.open_dataset(tmp_path / "all")[5]
+
+
+def _same_clip(a: dict, b: dict) -> None:
+    assert list(a) == list(b)
+    for k in a:
+        if k == "meta":
+            assert a[k] == b[k]
+        elif k == "agents":
+            for kk in b[k]:
+                np.testing.assert_array_equal(np.asarray(a[k][kk]), np.asarray(b[k][kk]), err_msg=kk)
+        else:
+            assert a[k].dtype == b[k].dtype, k
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_plain_webdataset_pipeline_checks_crcs_against_the_index(tmp_path):
+    """wds.WebDataset(...).compose(expand_segments(ds)) yields every clip equal, field by field, to open_dataset's;
+    a flipped byte is refused naming the tar member; a sample webdataset already decoded is refused."""
+    from gwdata.errors import CorruptClip
+    from gwdata.segment import expand_segments
+
+    clips = chain_clips(L=12, scene="a") + chain_clips(L=10, scene="b", seed=4)
+    _write(tmp_path / "ds", clips, max_segment_frames=9)
+    ds = gwdata.open_dataset(tmp_path / "ds")
+    got = list(wds.WebDataset(ds.shard_paths(), shardshuffle=False, empty_check=False).compose(expand_segments(ds)))
+    assert len(got) == len(ds) >= 8
+    for i, c in enumerate(got):
+        _same_clip(c, ds[i])
+    assert got[3]["depth"].dtype == np.float32 and got[3]["depth"].max() > 1  # metres, not 8-bit
+    # the stage's frame selection matches open_dataset's too (a folder works as the index)
+    sel = dict(fields=["meta", "points"], frames={"points": "obs"})
+    part = list(wds.WebDataset(ds.shard_paths(), shardshuffle=False, empty_check=False)
+                .compose(expand_segments(tmp_path / "ds", **sel)))
+    _same_clip(part[5], gwdata.open_dataset(tmp_path / "ds", **sel)[5])
+
+    with pytest.raises(GwdataError, match=r'decode\("rgb8"\) turns each 16-bit depth PNG.*destroying the depth'):
+        next(iter(wds.WebDataset(ds.shard_paths(), shardshuffle=False, empty_check=False).decode("rgb8")
+                  .compose(expand_segments(ds))))
+
+    row = ds.index.slice(4, 1).to_pylist()[0]
+    j = row["member_names"].index("f1.depth.png")
+    _flip(tmp_path / "ds" / row["shard"], row["member_offsets"][j] + 40)
+    with tarfile.open(tmp_path / "ds" / row["shard"]) as tf:
+        in_tar = {m.offset_data: m.name for m in tf}[row["member_offsets"][j]]
+    pipe = wds.WebDataset(ds.shard_paths(), shardshuffle=False, empty_check=False).compose(expand_segments(ds))
+    with pytest.raises(CorruptClip) as e:
+        list(pipe)
+    msg = str(e.value)
+    assert f"tar member {in_tar} fails its CRC32 check against the index" in msg and "\n" not in msg
+    assert e.value.record["member"] == in_tar and e.value.record["frame"] is not None
+    # without the index, plain webdataset serves the damaged member (what the stage is for)
+    from gwdata.segment import expand_segment
+
+    assert len([c for s in wds.WebDataset(ds.shard_paths(), shardshuffle=False, empty_check=False)
+                for c in expand_segment(s, fields=["meta"])]) == len(ds)
