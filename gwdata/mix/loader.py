@@ -7,11 +7,21 @@ import os
 
 import numpy as np
 
+from ..errors import CorruptClip, GwdataError
 from .collation import collate
 from .errors import MixError
 from .manifest import load_mix
 
 STATE_SCHEMA = "gwdata.mixstate/1"
+FILLER_TRIES = 64  # neighbouring clips tried for a batch whose every clip is corrupt
+
+
+class _WorkerFailure:
+    """What a DataLoader worker hands :class:`MixLoader` instead of raising: the error's one line (raised again in
+    the main process as GwdataError, so the console shows that line, not a worker traceback)."""
+
+    def __init__(self, line: str):
+        self.line = line
 
 
 def _dist_rank_world():
@@ -43,13 +53,18 @@ class _MixDatasetBase:
             "rel_pose"], frames={"depth": "obs"}``).
         batch_size: clips per rank and batch.
         collate_fn: applied to each batch's list of clip dicts (default :func:`collate`; None: yield the list).
+        skip_corrupt: a clip that fails its CRC32 check or decode (:class:`gwdata.errors.CorruptClip`) is
+            skipped instead of raising: its slot holds a copy of another clip of the batch (or of a neighbouring
+            clip of its source) flagged ``mix_padding`` (weight 0, like tail padding) with ``meta["mix_skipped"]``
+            = the error's record (shard, tar member, clip, frame, reason, plus ``line``, ``source``, ``index``,
+            ``epoch``, ``position`` and ``padding``). The schedule and every other clip are unchanged.
     Each clip's ``meta`` gains ``mix_source`` (source name), ``mix_epoch``, ``mix_position`` (its global
     position in the epoch) and ``mix_padding`` (True only for tail padding, a repeat of an epoch position
     served elsewhere); ``meta["key"]`` and ``meta["source"]`` name the clip.
     """
 
     def __init__(self, mix_path, epoch: int = 0, rank=None, world_size=None, fields=None, frames=None,
-                 batch_size: int = 32, collate_fn=collate, verify: bool = True):
+                 batch_size: int = 32, collate_fn=collate, verify: bool = True, skip_corrupt: bool = False):
         from ..dataset import open_dataset
 
         super().__init__()
@@ -66,6 +81,8 @@ class _MixDatasetBase:
         self.global_batch = self.world_size * self.batch_size
         self.fields, self.frames = fields, frames
         self.collate_fn = collate_fn
+        self.skip_corrupt = bool(skip_corrupt)
+        self._one_line_errors = False  # set by MixLoader: worker errors travel as their one line
         self.datasets = [open_dataset(p, fields=fields, frames=frames) for p in paths]
         for ds, src, n in zip(self.datasets, self.mix.sources, self.mix.clips):
             if len(ds) != n:
@@ -134,15 +151,42 @@ class _MixDatasetBase:
     def _read(self, epoch: int, positions: np.ndarray, padding: bool = False) -> list:
         # positions are always one contiguous range
         src, idx = self.mix.schedule(epoch, int(positions[0]), int(positions[-1]) + 1)
-        out = []
+        out, bad = [], []
         for pos, s, i in zip(positions.tolist(), src.tolist(), idx.tolist()):
-            c = self.datasets[s][i]
+            try:
+                c = self.datasets[s][i]
+            except CorruptClip as e:
+                if not self.skip_corrupt:
+                    raise
+                bad.append((len(out), dict(e.record, line=str(e), source=self.mix.names[s], index=i, epoch=epoch,
+                                           position=pos, padding=padding)))
+                out.append(None)
+                continue
             c["meta"]["mix_source"] = self.mix.names[s]
             c["meta"]["mix_epoch"] = epoch
             c["meta"]["mix_position"] = pos
             c["meta"]["mix_padding"] = padding
             out.append(c)
+        if bad:
+            filler = next((c for c in out if c is not None), None) or self._neighbour(epoch, int(src[0]),
+                                                                                      int(idx[0]))
+            for j, rec in bad:
+                out[j] = dict(filler, meta=dict(filler["meta"], mix_padding=True, mix_position=rec["position"],
+                                                mix_skipped=rec))
         return out
+
+    def _neighbour(self, epoch: int, s: int, i: int) -> dict:
+        """A readable clip near clip ``i`` of source ``s`` (the filler of a batch whose every clip is corrupt)."""
+        ds = self.datasets[s]
+        for k in range(1, min(len(ds), FILLER_TRIES + 1)):
+            try:
+                c = ds[(i + k) % len(ds)]
+            except CorruptClip:
+                continue
+            c["meta"].update(mix_source=self.mix.names[s], mix_epoch=epoch)
+            return c
+        raise GwdataError(f"clip {ds.keys[i]} and the {min(len(ds) - 1, FILLER_TRIES)} clips after it are all "
+                          f"corrupt; run gwdata manifest verify {ds.folder}", self.mix.path)
 
     def clip_at(self, position: int, epoch=None) -> dict:
         """Map-style access: the decoded clip at global ``position`` of ``epoch`` (default: the current)."""
@@ -162,7 +206,14 @@ class _MixDatasetBase:
         wid, nw = (0, 1) if info is None else (info.id, info.num_workers)
         epoch, consumed = self.epoch, self.consumed_samples
         for b in range(wid, self.mix.global_batches(self.global_batch, consumed), nw):
-            yield self.batch_at(b, epoch, consumed)
+            try:
+                batch = self.batch_at(b, epoch, consumed)
+            except (GwdataError, OSError) as e:
+                if info is None or not self._one_line_errors:
+                    raise
+                yield _WorkerFailure(str(e))  # a worker's raise would reach the console as a traceback
+                return
+            yield batch
 
     def dataloader(self, num_workers: int = 0, **kwargs) -> "MixLoader":
         """A DataLoader over this dataset that keeps ``consumed_samples`` right in the calling process."""
@@ -195,6 +246,9 @@ class MixLoader:
     global positions (``G``, or the tail's size) as consumed when it is handed out; after the last batch the
     dataset moves to the next epoch (position 0).
 
+    An error in a worker (a GwdataError or OSError, e.g. a corrupt clip without ``skip_corrupt``) is raised
+    here as a GwdataError with the error's one line, as with ``num_workers=0``, not as a worker traceback.
+
     ``state_dict()`` / ``load_state_dict()`` / ``set_epoch()`` / ``len()`` forward to the dataset. Not
     persistent workers (their dataset copies would not see the new epoch or position), always in order.
     """
@@ -216,9 +270,12 @@ class MixLoader:
 
     def __iter__(self):
         ds = self.dataset
+        ds._one_line_errors = True
         loader = self._DataLoader(ds, batch_size=None, num_workers=self.num_workers, **self._loader_kwargs)
         epoch = ds.epoch
         for batch in loader:
+            if isinstance(batch, _WorkerFailure):
+                raise GwdataError(batch.line)
             ds.consumed_samples += ds.batch_samples()  # G, or the tail's size for the last batch
             yield batch
         if ds.epoch == epoch:

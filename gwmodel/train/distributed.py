@@ -64,6 +64,14 @@ def all_max(info: DistInfo, values) -> list:
     return t.tolist()
 
 
+def all_sum(info: DistInfo, values) -> list:
+    """Element-wise sum over ranks of a few numbers (the step's clip counts after loading)."""
+    t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=_coll_device(info))
+    if info.distributed:
+        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return t.tolist()
+
+
 def all_mean(info: DistInfo, values) -> list:
     """Element-wise mean over ranks of a few numbers (logged losses and errors; NaN where any rank had NaN)."""
     t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=_coll_device(info))

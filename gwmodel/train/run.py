@@ -3,6 +3,8 @@
     config.json     the resolved config (gwmodel.config.to_dict; usable again as --config FILE)
     run.json        the run's identity: stage, total steps, global batch, data, init, seed
     metrics.jsonl   one JSON object per logged step (step is 1-based)
+    skipped_clips.jsonl  one JSON object per corrupt clip the loader skipped (step, shard, tar member, clip,
+                    frame, reason; gwmodel.train.trainer)
     events.*        TensorBoard scalars, only when the tensorboard package is installed
     ckpt-<step>/    checkpoints (gwmodel.train.checkpoint); latest names the newest
     data/           the stage's subset datasets and mix (gwmodel.train.data), when the stage filters clips
@@ -21,6 +23,7 @@ from .checkpoint import LATEST, checkpoints
 CONFIG = "config.json"
 RUN = "run.json"
 METRICS = "metrics.jsonl"
+SKIPPED = "skipped_clips.jsonl"
 # config fields that only steer bookkeeping (or are checked through the global batch): a resume may change them
 RESUMABLE_FIELDS = {"train": ("log_every", "ckpt_every", "keep_last", "batch_size", "grad_accum")}
 
@@ -87,13 +90,13 @@ def read_run_info(out) -> dict:
 
 
 class MetricsLog:
-    """Appends one JSON line per logged step to ``metrics.jsonl``, flushed line by line.
+    """Appends one JSON line per logged step to ``metrics.jsonl`` (or ``name``), flushed line by line.
 
     ``truncate_after(step)`` (on resume) drops every line of a later step, so each step appears once.
     """
 
-    def __init__(self, out, enabled: bool = True, tensorboard: bool = True):
-        self.path = Path(out) / METRICS
+    def __init__(self, out, enabled: bool = True, tensorboard: bool = True, name: str = METRICS):
+        self.path = Path(out) / name
         self.enabled = enabled
         self._f = None
         self.tb = None

@@ -11,6 +11,13 @@ step's gradient is the clip-weighted mean over the whole global batch for any sp
 (epoch-tail batches are smaller; the mixer's padding clips weigh 0). A step whose loss or gradient norm is not
 finite on any rank is skipped on every rank: nothing is written into the weights or the optimiser, the step still
 counts toward ``--steps`` and its batches stay consumed; three in a row stop the run with the clips' keys.
+
+A clip that fails its CRC32 check or decode is skipped, not fatal (:class:`gwdata.mix.MixDataset`'s
+``skip_corrupt``): its slot is weighted 0 like the mixer's padding, and the step's clip count that scales the loss
+is summed over the ranks after loading (only the rank that read the clip knows), so the schedule, every other
+clip and the resume state are unchanged. Each skip is one console line and a record in ``skipped_clips.jsonl``;
+the count is in metrics.jsonl, the checkpoint state and the final line. More skips than ``max_bad_clips`` (default
+the larger of 10 and 0.1 % of the clips read) stop the run with exit code 1.
 """
 
 from __future__ import annotations
@@ -32,10 +39,12 @@ from . import checkpoint as ckpt
 from . import distributed as dd
 from .data import PLANNING_STAGES, TrainData, data_lines, resolve_data
 from .optim import build_optimizer, stage_lr, stage_steps
-from .run import (LATEST, MetricsLog, check_resume, holds_run, identity, read_run_info, write_run_files)
+from .run import (LATEST, SKIPPED, MetricsLog, check_resume, holds_run, identity, read_run_info,
+                  write_run_files)
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 MAX_BAD_STEPS = 3
+BAD_CLIPS_MIN, BAD_CLIPS_FRACTION = 10, 0.001  # the default corrupt-clip budget: max(10, 0.1 % of clips read)
 WORLD_STAGES = ("2-world", "3")
 
 
@@ -60,6 +69,7 @@ class TrainSpec:
     workers: int = 0
     seed: int = 0
     progress: bool = True
+    max_bad_clips: Optional[int] = None  # corrupt clips a run may skip (None: max(10, 0.1 % of the clips read))
     hooks: dict = field(default_factory=dict)
 
 
@@ -90,8 +100,10 @@ def _check_spec(spec: TrainSpec, info: dd.DistInfo):
             raise GwdataError("--pretrained file does not exist", spec.pretrained)
     for p in inits:
         ckpt.resolve_checkpoint(p)
-    if holds_run(out) and not spec.resume:
-        raise GwdataError("--out already holds a run; add --resume to continue it, or choose another --out", out)
+    if not spec.resume and ((out / LATEST).is_file() or ckpt.checkpoints(out)):
+        # a folder whose run wrote no checkpoint yet (stopped at step 0) starts again without --resume
+        raise GwdataError("--out already holds a run with checkpoints; add --resume to continue it, or choose "
+                          "another --out", out)
     if spec.resume and not holds_run(out):
         raise GwdataError("--resume: no run to resume in this folder (no run.json or checkpoint)", out)
 
@@ -281,7 +293,8 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
 
     from gwdata.mix import MixDataset
 
-    ds = MixDataset(data.mix_path, batch_size=cfg.train.batch_size, rank=info.rank, world_size=info.world_size)
+    ds = MixDataset(data.mix_path, batch_size=cfg.train.batch_size, rank=info.rank, world_size=info.world_size,
+                    skip_corrupt=True)
     if state is not None:
         try:
             ds.load_state_dict(state["loader"])
@@ -340,8 +353,11 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
         dropped = log.truncate_after(start)
         if dropped:
             say(f"metrics.jsonl: dropped {dropped} line(s) logged after step {start}")
-    elif info.is_main and spec.resume:
+    elif info.is_main:
         log.truncate_after(0)
+    skips = MetricsLog(out, enabled=info.is_main, tensorboard=False, name=SKIPPED)
+    skips.truncate_after(start)
+    corrupt = int(state.get("corrupt_clips", 0)) if state is not None else 0
     stream = _Stream(ds, spec.workers)
     params = [p for p in model.parameters() if p.requires_grad]
     want_scores = stage in PLANNING_STAGES
@@ -354,13 +370,15 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
     keep_last = cfg.train.keep_last
 
     def save(step_done: int, snap=None):
-        # snap: (loader state, RNG state) taken when step ``step_done`` was complete (after an error mid-step)
+        # snap: (loader state, RNG state, corrupt clips) taken when step ``step_done`` was complete (after an error
+        # mid-step)
         rngs = [snap[1]] if snap is not None else dd.gather_objects(info, dd.rng_state())
         if info.is_main:
             st = {"format": ckpt.STATE_FORMAT, "step": step_done, "stage": stage, "config": to_dict(cfg),
                   "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": rngs,
                   "loader": snap[0] if snap is not None else stream.state_dict(), "world_size": Wd,
-                  "global_batch": G, "bad_streak": bad_streak, "run": ident}
+                  "global_batch": G, "bad_streak": bad_streak,
+                  "corrupt_clips": snap[2] if snap is not None else corrupt, "run": ident}
             ckpt.write_checkpoint(out, step_done, ckpt.model_state(model), st, keep_last)
         dd.barrier(info)
 
@@ -369,7 +387,7 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
     with _Signals() as signals:
         try:
             while step < total:
-                snap = (stream.state_dict(), dd.rng_state())
+                snap = (stream.state_dict(), dd.rng_state(), corrupt)
                 t0 = time.perf_counter()
                 batches, n_global = [], 0
                 for a in range(A):
@@ -379,11 +397,33 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
                     batches.append(b)
                     n_global += n
                 t_data = time.perf_counter() - t0
+                # corrupt clips the loader skipped: only the rank that read one knows, so the step's clip count
+                # (what scales every micro-batch's loss) is summed over the ranks before any backward
+                mine = [m["mix_skipped"] for b in batches for m in b["meta"] if "mix_skipped" in m]
+                lost, n_skip = dd.all_sum(info, [sum(1 for r in mine if not r["padding"]), len(mine)])
+                n_clips = n_global - int(lost)
+                if n_skip:
+                    corrupt += int(n_skip)
+                    for rec in [r for rs in dd.gather_objects(info, mine) for r in rs]:
+                        say(f"step {step + 1}: skipped a corrupt clip: {rec['line']}")
+                        skips.write({"step": step + 1, **{k: v for k, v in rec.items() if k != "line"}})
+                    budget = spec.max_bad_clips if spec.max_bad_clips is not None else \
+                        max(BAD_CLIPS_MIN, math.ceil(BAD_CLIPS_FRACTION * (step + 1) * G))
+                    if corrupt > budget:
+                        progress.close()
+                        rule = "--max-bad-clips" if spec.max_bad_clips is not None else \
+                            f"the larger of {BAD_CLIPS_MIN} and 0.1 % of the clips read; see --max-bad-clips"
+                        say(f"stopped at step {step} of {total}: {corrupt} corrupt clip{'s' if corrupt != 1 else ''} "
+                            f"skipped, over the budget "
+                            f"of {budget} ({rule}); they are listed in {out / SKIPPED}; check the data with gwdata "
+                            "manifest verify")
+                        code = EXIT_FAILED
+                        break
                 sums, bad_keys = {}, []
                 for a, batch in enumerate(batches):
                     keys = [m["key"] for m in batch["meta"]]
                     real = sum(1 for m in batch["meta"] if not m.get("mix_padding", False))
-                    scale = real * Wd / max(n_global, 1)
+                    scale = real * Wd / max(n_clips, 1)
                     ctx = net.no_sync() if (info.distributed and a < A - 1) else nullcontext()
                     with ctx:
                         dev = _to_device(batch, info.device)
@@ -419,7 +459,7 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
                     grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
                     bad = not math.isfinite(grad_norm)
                 lr = sched.lr
-                if not bad:
+                if not bad and n_clips > 0:  # a step whose every clip was skipped has nothing to learn from
                     opt.step()
                     bad_streak = 0
                 else:
@@ -430,7 +470,7 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
                 dt = time.perf_counter() - t0
 
                 # --- metrics (every rank joins the reductions of a logged step) --------------------------------
-                log_now = bad or step % cfg.train.log_every == 0 or step == total or stop
+                log_now = bad or n_skip or step % cfg.train.log_every == 0 or step == total or stop
                 record = None
                 if log_now or hook_step is not None:
                     names = sorted(sums)
@@ -442,7 +482,8 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
                     for k, v, c in zip(names, vals, cnts):
                         record[k] = _finite_or_none(v / c) if c else None
                     record.update({"lr": lr, "grad_norm": _finite_or_none(grad_norm), "clips_per_s": n_global / dt,
-                                   "data_wait": t_data / dt, "epoch": ds.epoch, "skipped": bool(bad)})
+                                   "data_wait": t_data / dt, "epoch": ds.epoch, "skipped": bool(bad),
+                                   "corrupt_clips": int(n_skip), "corrupt_clips_total": corrupt})
                 if bad:
                     everyone = [k for ks in dd.gather_objects(info, bad_keys) for k in ks]
                     record["bad_keys"] = everyone
@@ -487,8 +528,11 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
             code = EXIT_FAILED
     progress.close()
     log.close()
+    skips.close()
     if spec.hooks.get("end") is not None:
         spec.hooks["end"](model, info.rank)
     if code == EXIT_OK:
-        say(f"done: {total} steps; checkpoint {out / f'ckpt-{total}'}")
+        say(f"done: {total} steps; checkpoint {out / f'ckpt-{total}'}"
+            + (f"; {corrupt} corrupt clip{'s' if corrupt != 1 else ''} skipped (listed in {out / SKIPPED})"
+               if corrupt else ""))
     return code
