@@ -94,3 +94,66 @@ def test_stage1_forward_on_one_dataset_folder(tiny_run, tiny_mix, tmp_path):
     assert res["video_depth"]["model"]["metric"]["pixels"] == int((gt > 0).sum())
     assert set(res["future_depth"]) == {"scene_blind_rows"}
     assert "model" not in res.get("planning", {})
+
+
+def _damage(ds, clip: int, member: str):
+    """Flip one byte in the middle of ``member`` of clip ``clip``; returns the member's name in the tar."""
+    import tarfile
+
+    row = ds.index.slice(clip, 1).to_pylist()[0]
+    j = row["member_names"].index(member)
+    path = ds.folder / row["shard"]
+    with tarfile.open(path) as tf:
+        name = {m.offset_data: m.name for m in tf}[row["member_offsets"][j]]
+    data = bytearray(path.read_bytes())
+    data[row["member_offsets"][j] + row["member_sizes"][j] // 2] ^= 1
+    path.write_bytes(bytes(data))
+    return name
+
+
+def test_corrupt_clips_are_skipped_and_each_pass_counts_clips_once(tiny_run, tiny_mix, tmp_path):
+    import shutil
+
+    import gwdata
+    from gwmodel.evaluate import runner
+
+    folder = tmp_path / "openscene"
+    shutil.copytree(tiny_mix.datasets["openscene"], folder)
+    ds = gwdata.open_dataset(folder)
+    # the first clip's first depth frame and the last clip's last image are each held by that clip alone
+    depth_member = _damage(ds, 0, "f0.depth.png")
+    image_member = _damage(ds, len(ds) - 1, "f7.jpg")
+    bars = []
+
+    class Bar:
+        def __init__(self, n, label):
+            self.total, self.label, self.n = n, label, 0
+            bars.append(self)
+
+        def update(self, k):
+            self.n += k
+
+        def close(self):
+            pass
+
+    lines = []
+    sources = runner.resolve_sources(folder)
+    sources[0].indices = list(range(len(ds)))
+    res = runner.evaluate(None, None, "1", sources, progress=Bar, on_skip=lines.append)
+    # one bar per pass, each counting its clips once: 13 clips, then the 12 whose depth read in pass 1
+    assert [(b.label.split(" (")[0], b.total, b.n) for b in bars] == [("reference depth", 13, 13),
+                                                                       ("model and baselines", 12, 12)]
+    assert res["clips"] == {"openscene": 11}
+    assert [(r["member"], r["pass"]) for r in res["skipped"]] == [(depth_member, "reference depth"),
+                                                                   (image_member, "model")]
+    assert len(lines) == 2 and all("\n" not in x and "skipped a corrupt clip" in x for x in lines)
+    assert res["sources"]["openscene"]["pose"]["static_camera"]["sequences"] == 11
+
+    out = tmp_path / "eval"
+    r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", str(tiny_run), "--data", str(folder), "--out", str(out),
+                                 "--clips", "13", "--no-progress"], obj={})
+    assert r.exit_code == 0, r.output
+    assert f"tar member {image_member} fails its CRC32 check" in r.output and "2 corrupt clips skipped" in r.output
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["clips"] == {"openscene": 11} and len(doc["skipped"]) == 2
+    assert f"tar member {depth_member}" in (out / "metrics.md").read_text()

@@ -68,13 +68,17 @@ def evaluate(checkpoint, data, out, clips, stage, batch_size, device, no_progres
     click.echo(f"evaluate {ck} (step {state.get('step')}, stage {stage} forward) on {device}: "
                + ", ".join(f"{s.name} {len(s.indices)} clips" for s in sources))
 
-    def bar(n):
-        return tqdm(total=n, unit="clip", desc="evaluate", disable=no_progress, dynamic_ncols=True)
+    def bar(n, label):
+        return tqdm(total=n, unit="clip", desc=label, disable=no_progress, dynamic_ncols=True)
 
-    res = runner.evaluate(model, cfg, stage, sources, device=torch_device, batch_size=batch_size, progress=bar)
+    res = runner.evaluate(model, cfg, stage, sources, device=torch_device, batch_size=batch_size, progress=bar,
+                          on_skip=click.echo)
     doc = {"format": report.FORMAT, "checkpoint": str(ck), "step": state.get("step"), "stage": stage,
            "data": str(data), **res}
     out.mkdir(parents=True, exist_ok=True)
     report.write_json(out / "metrics.json", doc)
     report.write_markdown(out / "metrics.md", doc)
-    click.echo(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}")
+    skipped = res.get("skipped", [])
+    click.echo(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}"
+               + (f"; {len(skipped)} corrupt clip{'s' if len(skipped) != 1 else ''} skipped (listed under "
+                  "\"skipped\" in metrics.json)" if skipped else ""))

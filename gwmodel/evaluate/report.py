@@ -115,6 +115,10 @@ def markdown(doc: dict) -> str:
              "- The scene-blind row median is a reference, not a method: per pixel row, the median ground-truth "
              "depth over the evaluated clips of the source. The PDM columns approximate NAVSIM's PDM score without "
              "a map (docs/training.md, \"Score targets\"); protocols: docs/evaluation.md.", ""]
+    if doc.get("skipped"):
+        lines.append(f"- skipped {len(doc['skipped'])} corrupt clip(s), left out of every metric: "
+                     + "; ".join(f"{r['source']} {r['clip']} (tar member {r['member']}: {r['reason']})"
+                                 for r in doc["skipped"]))
     for note in doc.get("notes", []):
         lines.append(f"- {note}")
     if doc.get("notes"):

@@ -9,6 +9,11 @@ Which outputs are measured follows the stage the model runs (by default the stag
 for): stage ``1`` sees all F frames, the others the n_obs observed ones; video depth and pose are measured on the
 frames the model saw; future depth needs a world stage (``2-world``, ``3``) and the model's planning a planner
 stage (``2-plan``, ``3``). Baselines are measured in every run.
+
+A clip that fails its CRC32 check or decode (:class:`gwdata.errors.CorruptClip`) is skipped, reported through
+``on_skip`` (one line each) and listed under ``skipped`` in the result (shard, tar member, clip, frame, reason,
+source, pass): it counts in no metric (a clip whose damage only the second pass reads, an image say, still gave
+the first pass's depth reference its intact ground-truth depth).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gwdata.errors import GwdataError
+from gwdata.errors import CorruptClip, GwdataError
 
 from .. import score_targets as st
 from . import planning
@@ -147,13 +152,16 @@ def check_clip_shape(meta: dict, patch: int, where) -> None:
                           f"--size at a multiple of {patch}", where)
 
 
-def evaluate(model, cfg, stage: str, sources: list, device="cpu", batch_size: int = 4, progress=None) -> dict:
+def evaluate(model, cfg, stage: str, sources: list, device="cpu", batch_size: int = 4, progress=None,
+             on_skip=None) -> dict:
     """Run the model and the baselines over the chosen clips of ``sources``; returns the metrics dict.
 
     Args:
         model: a GeoWorldAD in eval mode (or None: baselines only); cfg its config; stage the forward stage.
         sources: [Source] with ``indices`` chosen.
-        progress: callable(n_clips) -> context manager with ``update(n)`` (e.g. a tqdm factory), or None.
+        progress: callable(n_clips, label) -> context manager with ``update(n)`` (e.g. a tqdm factory), or None;
+            called once per pass, each bar counting that pass's clips once.
+        on_skip: callable(line) told of each corrupt clip skipped (None: silent; they are in ``skipped``).
     """
     import torch
 
@@ -161,37 +169,61 @@ def evaluate(model, cfg, stage: str, sources: list, device="cpu", batch_size: in
     from gwdata.mix import collate
 
     patch = cfg.backbone.patch_size if cfg is not None else 1
+    skipped = []
+
+    def read(ds, src, i, which):
+        try:
+            return ds[i]
+        except CorruptClip as e:
+            skipped.append(dict(e.record, source=src.name, index=i, **{"pass": which}))
+            if on_skip is not None:
+                on_skip(f"skipped a corrupt clip: {e}")
+            return None
+
     total = sum(len(s.indices) for s in sources)
-    bar = progress(2 * total) if progress else None
     # pass 1: the scene-blind depth reference from the ground truth of every chosen clip
+    bar = progress(total, "reference depth (pass 1 of 2)") if progress else None
     rows = RowMedianDepth()
+    kept = {}
     for src in sources:
         ds = open_dataset(src.path, fields=["meta", "depth"])
+        kept[src.name] = []
         for i in src.indices:
-            c = ds[i]
-            check_clip_shape(c["meta"], patch, src.path)
-            rows.add(src.name, c["depth"])
+            c = read(ds, src, i, "reference depth")
+            if c is not None:
+                check_clip_shape(c["meta"], patch, src.path)
+                rows.add(src.name, c["depth"])
+                kept[src.name].append(i)
             if bar:
                 bar.update(1)
+    if bar:
+        bar.close()
     ref = rows.maps()
     pools = Pools()
     counts = {}
+    bar = progress(sum(len(v) for v in kept.values()), "model and baselines (pass 2 of 2)") if progress else None
     for src in sources:
         ds = open_dataset(src.path)
-        counts[src.name] = len(src.indices)
-        for b0 in range(0, len(src.indices), batch_size):
-            clips = [ds[i] for i in src.indices[b0:b0 + batch_size]]
-            batch = collate(clips)
-            out = None
-            if model is not None:
-                with torch.no_grad():
-                    out = model(_to_device(batch, device), stage)
-            _measure(pools, src.name, batch, out, stage, ref.get(src.name))
+        counts[src.name] = 0
+        indices = kept[src.name]
+        for b0 in range(0, len(indices), batch_size):
+            chunk = indices[b0:b0 + batch_size]
+            clips = [c for c in (read(ds, src, i, "model") for i in chunk) if c is not None]
+            counts[src.name] += len(clips)
+            if clips:
+                batch = collate(clips)
+                out = None
+                if model is not None:
+                    with torch.no_grad():
+                        out = model(_to_device(batch, device), stage)
+                _measure(pools, src.name, batch, out, stage, ref.get(src.name))
             if bar:
-                bar.update(len(clips))
+                bar.update(len(chunk))
     if bar:
         bar.close()
     result = {"clips": counts, "sources": {s.name: pools.result(s.name) for s in sources}, ALL: pools.result(ALL)}
+    if skipped:
+        result["skipped"] = skipped
     return result
 
 
