@@ -67,9 +67,10 @@ def _inspect_mix(path: Path, world_size, batch_size) -> bool:
 @click.argument("path", type=click.Path(exists=True))
 @click.option("--clip", "clip_index", default=0, show_default=True, help="Which clip to show (datasets).")
 @click.option("--world-size", type=click.IntRange(min=1), default=None,
-              help="Mix manifests: also show how an epoch splits into batches over this many ranks.")
+              help="Mix manifests: also show how an epoch splits into batches over this many ranks (default: "
+                   "not shown).")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None,
-              help="Mix manifests: the per-rank batch size for --world-size.")
+              help="Mix manifests: the per-rank batch size for --world-size (no default: give both).")
 def inspect(path, clip_index, world_size, batch_size):
     """Print a converted dataset's manifest summary and one clip's keys, shapes and value ranges.
 

@@ -15,7 +15,7 @@ def manifest():
 @click.argument("parts", nargs=-1, required=True, type=click.Path(exists=True))
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder of the merged manifest.")
 def manifest_merge(parts, out):
-    """Join dataset folders (e.g. --partition outputs) into one manifest, checking every checksum."""
+    """Join dataset folders, such as --partition outputs, into one manifest, checking every checksum."""
     from gwdata.manifest import merge_manifests
 
     m = merge_manifests(parts, out)

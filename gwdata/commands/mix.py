@@ -22,10 +22,11 @@ import click
 @click.option("--epoch-clips", type=click.IntRange(min=1), default=None,
               help="Epoch length in clips (default: the total clips of all sources).")
 @click.option("--epoch-source", default=None, metavar="NAME",
-              help="Make one epoch one pass over this source (the shortest epoch holding each of its clips once).")
+              help="Make one epoch one pass over this source (the shortest epoch holding each of its clips once; "
+                   "default: none, see --epoch-clips).")
 @click.option("--split", default=None,
               help="Require every source to have this one split name (a source folder holding SPLIT/manifest.json "
-                   "selects it). Datasets name splits differently, so without it differing names are a note.")
+                   "selects it). Datasets name splits differently, so by default (none) differing names are a note.")
 def mix(manifests, ratio, out, seed, epoch_clips, epoch_source, split):
     """Mix converted datasets at an exact ratio: write a mix manifest for gwdata.mix.MixDataset.
 

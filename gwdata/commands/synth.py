@@ -10,7 +10,8 @@ import click
 @click.option("--scenes", default=2, show_default=True, type=click.IntRange(1), help="Scenes (logs) to write.")
 @click.option("--seed", default=0, show_default=True, help="Synthetic world seed.")
 @click.option("--scale", default=None, type=click.FloatRange(min=0.02, max=4.0),
-              help="Image scale of the native camera, 0.02 to 4 (default: small).")
+              help="Image scale of the native camera, 0.02 to 4 (default: nuscenes 0.5, openscene 0.5, "
+                   "paralleldomain 0.5, realdrivesim 0.25).")
 def synth(source, out, scenes, seed, scale):
     """Write the synthetic ground-truth world in SOURCE's native on-disk layout (no download needed)."""
     from gwdata.synth.native import write_native

@@ -324,7 +324,7 @@ class OpenSceneSource(Source):
     cli_options = [
         click.Option(["--scene-filter"], default=None, type=click.Path(exists=True, dir_okay=False),
                      help="NAVSIM scene-filter YAML (tokens, log_names) or a text file of scene tokens: emit "
-                          "only clips whose current frame token is listed."),
+                          "only clips whose current frame token is listed (default: none, every clip)."),
     ]
 
     def __init__(self, root, options: dict):

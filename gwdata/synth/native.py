@@ -15,6 +15,11 @@ SCENE_SECONDS = 8.0  # each scene/log covers this much of the drive: 16 frames a
 _OPENSCENE_LOG = "2021.05.12.22.00.38_veh-35_01008_01518"
 
 
+#: image scale of each source's native camera when none is given (ParallelDomain-sized RealDriveSim renders are
+#: larger, so it starts smaller)
+DEFAULT_SCALES = {"nuscenes": 0.5, "openscene": 0.5, "paralleldomain": 0.5, "realdrivesim": 0.25}
+
+
 def write_native(source: str, root, scenes: int = 2, seed: int = 0, scale=None) -> dict:
     """Write ``scenes`` scenes of World(seed) as ``source``'s native dataset under ``root``.
 
@@ -39,19 +44,19 @@ def write_native(source: str, root, scenes: int = 2, seed: int = 0, scale=None) 
         from .nuscenes_writer import SceneSpec, write_nuscenes
         details = write_nuscenes(root, world, scenes=[SceneSpec(f"scene-{k + 1:04d}", t, n2hz)
                                                       for k, t in enumerate(starts)],
-                                 scale=0.5 if scale is None else scale, images={"CAM_FRONT"}, radar=False,
+                                 scale=DEFAULT_SCALES[source] if scale is None else scale, images={"CAM_FRONT"}, radar=False,
                                  lidar_sweeps=0, camera_sweeps=0)
     elif source == "openscene":
         from .openscene_writer import LogSpec, write_openscene
         details = write_openscene(root, world, logs=[LogSpec(f"{_OPENSCENE_LOG[:-5]}{k:05d}", t0=t, n_frames=n2hz)
                                                      for k, t in enumerate(starts)],
-                                  scale=0.5 if scale is None else scale, render_cameras=("CAM_F0",))
+                                  scale=DEFAULT_SCALES[source] if scale is None else scale, render_cameras=("CAM_F0",))
     elif source == "paralleldomain":
         from .dgp_writer import write_paralleldomain
         details = write_paralleldomain(root, world, scenes=[{"t0": t} for t in starts],
-                                       scale=0.5 if scale is None else scale, n_frames=int(SCENE_SECONDS * 10))
+                                       scale=DEFAULT_SCALES[source] if scale is None else scale, n_frames=int(SCENE_SECONDS * 10))
     else:
         from .dgp_writer import write_realdrivesim
         details = write_realdrivesim(root, world, scenes=[{"t0": t} for t in starts],
-                                     scale=0.25 if scale is None else scale, n_frames=n2hz)
+                                     scale=DEFAULT_SCALES[source] if scale is None else scale, n_frames=n2hz)
     return {"source": source, "root": str(root), "scenes": scenes, "world_seed": seed, "details": details}
