@@ -3,7 +3,8 @@
 Output folder::
 
     manifest.json, index.parquet, shards/       the converted dataset (index and manifest written last)
-    failures.jsonl                              failed and skipped scenes, failed and flagged frames (latest run)
+    failures.jsonl                              failed and skipped scenes, failed and flagged frames (latest run;
+                                                files named by their path relative to --root)
     .gwdata/job.json                            the job this folder belongs to (source, split, partition)
     .gwdata/parts/<prefix>-<scene>-NNNNNN.tar   one finished scene's segments, cut to the shard limits
     .gwdata/parts/<scene>.index.parquet         that scene's index rows
@@ -359,8 +360,6 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
     check_out_and_root(root, out)
     cls = get_source(source_name)
     src = cls(root, source_options)
-    for line in src.startup_notes():
-        echo(line)
     tasks = sorted(src.list_scenes(), key=lambda t: t.scene)
     names = [_scene_file(t.scene) for t in tasks]
     if len(set(names)) != len(names):
@@ -385,7 +384,9 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
     prefix = clipfmt.sanitize_key(prefix)
     limits = (int(max_shard_clips), int(max_shard_bytes))
     work = out / WORK
-    _claim_folder(out, work, header, partition if part_spec else None, overwrite)
+    _claim_folder(out, work, header, partition if part_spec else None, overwrite, echo)
+    for line in src.startup_notes():  # after every input check: a refused job prints its one error line only
+        echo(line)
     for sub in ("parts", "done", "failed"):
         (work / sub).mkdir(parents=True, exist_ok=True)
     _clean_temps(out, work)
@@ -419,7 +420,7 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
     failed_scenes = [t.scene for t in tasks if done.get(t.scene) is None]
     summary.failed = len(failed_scenes)
     summary.skipped = sum(1 for t in tasks if (done.get(t.scene) or {}).get("status") == "skipped")
-    _write_failures(out, work, tasks, done)  # first: it must exist even when packing finds no clip at all
+    _write_failures(out, work, tasks, done, root)  # first: it must exist even when packing finds no clip at all
     for t in tasks:
         rec = done.get(t.scene)
         if rec:
@@ -481,18 +482,20 @@ def _what_overwrite_deletes(out: Path, work: Path) -> str:
     return "; ".join(parts)
 
 
-def _claim_folder(out: Path, work: Path, header: dict, partition, overwrite: bool):
+def _claim_folder(out: Path, work: Path, header: dict, partition, overwrite: bool, echo=print):
     """One output folder holds one job: packing deletes shards it did not write, so two partitions (or two
     sources) sharing a folder would destroy each other's output. Refuse that up front, saying what
-    ``--overwrite`` would delete."""
+    ``--overwrite`` would delete; with ``--overwrite``, say it before deleting anything."""
     mine = {"source": header["source"], "split": header["split"], "partition": partition}
     path = work / "job.json"
     theirs = _load_json(path)
-    if theirs is not None and theirs != mine and not overwrite:
+    if theirs is not None and theirs != mine:
         part = f"partition {theirs.get('partition')}" if theirs.get("partition") else "all scenes (no partition)"
-        raise GwdataError(f"this folder already holds a conversion of {theirs.get('source')}/{theirs.get('split')}, "
-                          f"{part}; give each job (each --partition) its own --out. --overwrite would delete "
-                          f"{_what_overwrite_deletes(out, work)}", out)
+        what = f"{theirs.get('source')}/{theirs.get('split')}, {part}"
+        if not overwrite:
+            raise GwdataError(f"this folder already holds a conversion of {what}; give each job (each --partition) "
+                              f"its own --out. --overwrite would delete {_what_overwrite_deletes(out, work)}", out)
+        echo(f"--overwrite: {out} holds a conversion of {what}; replacing {_what_overwrite_deletes(out, work)}")
     work.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, mine)
 
@@ -641,7 +644,23 @@ def _remove_stale_shards(out: Path, manifest: dict):
                 p.unlink()
 
 
-def _write_failures(out, work, tasks, done):
+def _root_relative(root):
+    """A function mapping a path under ``root`` (absolute, or relative to the working directory as a source built
+    it from a relative --root) to its path relative to ``root``; other paths are kept. Applied to messages too:
+    every source's failures.jsonl names files the same way, whatever the source joined them with."""
+    base = os.path.abspath(root)
+    prefixes = sorted({base + os.sep} | ({os.path.normpath(str(root)) + os.sep}
+                                          if not os.path.isabs(str(root)) and os.path.normpath(str(root)) != "."
+                                          else set()), key=len, reverse=True)
+    pattern = re.compile(r"(?<![\w./-])(?:" + "|".join(re.escape(x) for x in prefixes) + ")")
+
+    def rel(text):
+        return text if not isinstance(text, str) else pattern.sub("", text)
+    return rel
+
+
+def _write_failures(out, work, tasks, done, root):
+    rel = _root_relative(root)
     lines = []
     for t in tasks:
         rec = done.get(t.scene)
@@ -649,13 +668,14 @@ def _write_failures(out, work, tasks, done):
         if rec is None:
             err = _load_json(work / "failed" / f"{name}.json") or {"scene": t.scene, "stage": "?",
                                                                     "error": "not converted", "traceback": ""}
-            lines.append({"scene": t.scene, "kind": "error", "stage": err.get("stage"), "error": err.get("error"),
-                          "traceback": err.get("traceback", "")})
+            lines.append({"scene": t.scene, "kind": "error", "stage": err.get("stage"),
+                          "error": rel(err.get("error")), "traceback": err.get("traceback", "")})
             continue
         if rec["status"] == "skipped":
             lines.append({"scene": t.scene, "kind": "skip", "stage": rec.get("stage", "assemble"),
-                          "error": rec.get("reason", ""), "traceback": ""})
+                          "error": rel(rec.get("reason", "")), "traceback": ""})
         for r in rec.get("frame_records", []):
+            r = {**r, "file": rel(r.get("file")), "reason": rel(r["reason"])}
             where = f"{r['file']}: " if r.get("file") else ""
             lines.append({**r, "stage": "assemble", "error": f"{where}{r['reason']}", "traceback": ""})
     write_bytes_atomic(out / "failures.jsonl",

@@ -543,11 +543,12 @@ def test_bad_input_scenes_are_isolated(raw, tmp_path):
     assert set(frames) == {"scene-0161", "scene-0004"}  # a missing file is no failure: flagged or skipped
     # scene-0004's only clip observes the truncated frame: no clip is left, so the scene is a skip as well
     assert set(fails) == {"scene-0003", "scene-0002", "scene-0004"} and fails["scene-0004"]["kind"] == "skip"
-    assert frames["scene-0161"]["file"] == str(lid) and "truncated" in frames["scene-0161"]["reason"] \
+    # files are named relative to --root, as by every source
+    assert frames["scene-0161"]["file"] == str(lid.relative_to(bad)) and "truncated" in frames["scene-0161"]["reason"] \
         and frames["scene-0161"]["clips"]
     assert fails["scene-0003"]["kind"] == "error" and "calibrated_sensor" in fails["scene-0003"]["error"] \
         and dangling in fails["scene-0003"]["error"] and "sample_data.json" in fails["scene-0003"]["error"]
-    assert frames["scene-0004"]["file"] == str(jpg) and frames["scene-0004"]["clips"]
+    assert frames["scene-0004"]["file"] == str(jpg.relative_to(bad)) and frames["scene-0004"]["clips"]
     assert fails["scene-0002"]["kind"] == "skip" and "a clip needs 4" in fails["scene-0002"]["error"]
     done = json.loads((out / ".gwdata" / "done" / "scene-0001.json").read_text())
     assert done["status"] == "done" and done["clips"] == 12 - 4 + 1 - 2  # clips observing frame 2 are skipped

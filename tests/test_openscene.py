@@ -378,10 +378,12 @@ def test_bad_inputs_fail_or_skip_per_log(converted, raw):
     root, logs = raw
     fails = {json.loads(x)["scene"]: json.loads(x) for x in (out / "failures.jsonl").read_text().splitlines()}
     assert fails[BAD["trunc"]]["kind"] == "error" and "truncated" in fails[BAD["trunc"]]["error"]
-    assert logs[BAD["trunc"]].pickle in fails[BAD["trunc"]]["error"]
+    # files are named relative to --root, as by every source
+    rel = {k: os.path.relpath(logs[BAD[k]].pickle, root) for k in ("trunc", "nocams")}
+    assert fails[BAD["trunc"]]["error"].startswith(f"{rel['trunc']}: ")
     e = fails[BAD["nocams"]]
     assert e["kind"] == "error" and "frame 5" in e["error"] and "'cams'" in e["error"]
-    assert logs[BAD["nocams"]].pickle in e["error"]
+    assert rel["nocams"] in e["error"] and str(root) not in e["error"]
     e = fails[BAD["truncpcd"]]
     assert e["kind"] == "frame" and "PCD is truncated" in e["error"] and e["file"].endswith(".pcd")
     e = fails[BAD["missjpg"]]

@@ -131,9 +131,10 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     assert len(by_scene[A]) == 5 + 4 * 4 and len(by_scene[B]) == 1 and len(by_scene[C]) == 1
     fails = {f["scene"]: f for f in map(json.loads, open(os.path.join(out, "failures.jsonl")))}
     assert set(fails) == {NO_CAMERA, CORRUPT, "scene_000009"}
-    cal = os.path.join(root, NO_CAMERA, "calibration", os.path.basename(info[A]["calibration"]))
+    # files are named relative to --root, as by every source
+    cal = os.path.join(NO_CAMERA, "calibration", os.path.basename(info[A]["calibration"]))
     assert fails[NO_CAMERA]["error"].startswith(cal) and "no entry for camera yaw-0" in fails[NO_CAMERA]["error"]
-    npz = os.path.join(root, CORRUPT, "depth", "yaw-0", "000000000000000005.npz")
+    npz = os.path.join(CORRUPT, "depth", "yaw-0", "000000000000000005.npz")
     assert fails[CORRUPT]["error"].startswith(npz) and "corrupt" in fails[CORRUPT]["error"]
     assert fails[CORRUPT]["kind"] == "frame" and fails[CORRUPT]["file"] == npz and fails[CORRUPT]["clips"]
     assert "scene_000009" in fails["scene_000009"]["error"] and "missing" in fails["scene_000009"]["error"]

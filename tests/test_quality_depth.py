@@ -42,7 +42,9 @@ def _check_partial_scene(out, summary, scene, lost_file, lost_token):
     warn = [r for r in _failures(out) if r["kind"] == "warning"]
     assert len(warn) == 1 and summary.frame_warnings == 1
     (w,) = warn
-    assert w["scene"] == scene and w["token"] == lost_token and w["file"] == str(lost_file)
+    # named relative to --root, as by every source
+    assert w["scene"] == scene and w["token"] == lost_token and not os.path.isabs(w["file"])
+    assert str(lost_file).endswith(os.sep + w["file"]) and os.sep in w["file"]
     assert "depth empty after the range cut [1, 150] m" in w["reason"] and len(w["reason"].splitlines()) == 1
     assert len(w["clips"]) == 2 and len(w["flagged"]) == 1
     clips = sorted((c for c in _clips(out) if c["meta"]["scene"] == scene), key=lambda c: c["meta"]["timestamps_us"])
@@ -83,7 +85,8 @@ def test_dense_millimetre_scene_is_an_error_naming_the_median(pd_mm):
     m = re.search(r"depth looks like millimetres: median ([0-9.e+]+) m", err["error"])
     assert m, err["error"]
     s = info[ALL_MM]
-    assert err["error"].startswith(os.path.join(s["dir"], "depth", "yaw-0"))  # names the first such file
+    # names the first such file, relative to --root
+    assert err["error"].startswith(os.path.join(os.path.basename(s["dir"]), "depth", "yaw-0"))
     # the median the message quotes is that of the raw samples in view (sky included, as the source wrote it)
     medians = []
     for stem in s["stems"]:  # every frame is in some clip
@@ -152,7 +155,7 @@ def test_lidar_in_millimetres(lidar_root, tmp_path):
     (err,) = [r for r in _failures(out) if r["kind"] == "error"]
     assert err["scene"] == ALL_MM
     assert "depth looks like millimetres: median 1e+04 m" in err["error"]
-    assert err["error"].startswith(str(lidar_root / ALL_MM / "0.npy"))
+    assert err["error"].startswith(f"{ALL_MM}/0.npy: ")
 
 
 def test_a_range_cut_below_the_scene_fails_it_with_the_reason(lidar_root, tmp_path):

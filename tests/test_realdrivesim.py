@@ -111,6 +111,8 @@ def test_scenes_convert_and_bad_inputs_are_clear_per_scene_entries(raw, converte
     assert len(by_scene[TEN_HZ]) == 5  # 40 frames at 10 Hz, 0.5 s steps: one 8-frame clip per phase
     fails = {f["scene"]: f for f in map(json.loads, open(os.path.join(out, "failures.jsonl")))}
     assert set(fails) == {NO_CAMERA, CORRUPT}
+    # files are named relative to --root, as by every source
+    cal_path, corrupt = os.path.relpath(cal_path, root), os.path.relpath(corrupt, root)
     assert fails[NO_CAMERA]["error"] == f"{cal_path}: calibration has no CS_FRONT entry (has: HDL_32E, HDL_64E)"
     assert fails[CORRUPT]["error"].startswith(f"{corrupt}: depth npz is corrupt")
     assert fails[CORRUPT]["kind"] == "frame" and fails[CORRUPT]["clips"]
