@@ -62,3 +62,48 @@ def test_no_command_summary_is_cut_inside_a_sentence():
         short = cmd.get_short_help_str(limit=10000)
         assert short.count("(") == short.count(")"), (path, short)
         assert not re.search(r"\b(e\.g|i\.e|etc|vs)\.$", short), (path, short)
+
+
+def test_inspect_exits_1_on_a_corrupt_clip(tmp_path):
+    import gwdata
+    from tests.clipfactory import write_toy_dataset
+
+    write_toy_dataset(tmp_path, n_clips=2, max_clips=2)
+    row = gwdata.open_dataset(tmp_path).index.slice(1, 1).to_pylist()[0]
+    shard = tmp_path / row["shard"]
+    data = bytearray(shard.read_bytes())
+    data[row["member_offsets"][row["member_names"].index("f3.jpg")] + 10] ^= 1
+    shard.write_bytes(bytes(data))
+    assert CliRunner().invoke(cli, ["inspect", str(tmp_path), "--clip", "0"]).exit_code == 0
+    r = CliRunner().invoke(cli, ["inspect", str(tmp_path), "--clip", "1"])
+    assert r.exit_code == 1, r.output
+    assert r.output.strip().splitlines()[-1].startswith("error: ") and "frame 3: tar member" in r.output
+
+
+@pytest.mark.parametrize("source", ["paralleldomain", "realdrivesim"])
+def test_an_empty_root_is_refused_before_any_startup_note(source, tmp_path):
+    (tmp_path / "raw").mkdir()
+    r = CliRunner().invoke(cli, ["convert", source, "--root", str(tmp_path / "raw"), "--out", str(tmp_path / "out"),
+                                 "--no-progress"])
+    assert r.exit_code == 2
+    assert r.output.splitlines() == [f"error: {tmp_path / 'raw'}: no scenes to convert (check --root, --split and "
+                                     "filters)"]
+
+
+def test_overwriting_another_sources_dataset_says_first_what_it_replaces(tiny_mix, tmp_path):
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(tiny_mix.datasets["openscene"], out)
+    args = ["convert", "nuscenes", "--root", str(tiny_mix.raw["nuscenes"]), "--out", str(out), "--size", "112x56",
+            "--workers", "1", "--no-progress"]
+    r = CliRunner().invoke(cli, args)
+    # an occupied --out is refused before the source's start-up line (its table summary)
+    assert r.exit_code == 2 and len(r.output.splitlines()) == 1, r.output
+    assert "already holds a conversion of openscene/mini" in r.output
+    r = CliRunner().invoke(cli, args + ["--overwrite"])
+    assert r.exit_code == 0, r.output
+    first = r.output.splitlines()[0]
+    assert first.startswith(f"--overwrite: {out} holds a conversion of openscene/mini, all scenes (no partition); "
+                            "replacing its 13 clips in 1 shards (") and " MiB: " in first
+    assert r.output.splitlines()[1].startswith("nuScenes ")  # then the source's start-up line

@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from ..errors import GwdataError
+from ..errors import CorruptClip, GwdataError
 
 MIX_SCHEMA_PREFIX = "gwdata.mix/"
 
@@ -76,7 +76,7 @@ def inspect(path, clip_index, world_size, batch_size):
 
     PATH is a dataset folder (or its manifest.json) or a mix manifest written by gwdata mix: then the sources
     (with whether each manifest is unchanged), weights, clips per epoch, repeats and the loader plan. Exit code 1
-    when a mix source is missing or changed.
+    when a mix source is missing or changed, or when the clip is corrupt (fails its CRC32 check or decode).
     """
     import gwdata
 
@@ -105,7 +105,11 @@ def inspect(path, clip_index, world_size, batch_size):
         return
     if not -len(ds) <= clip_index < len(ds):
         raise GwdataError(f"--clip {clip_index} is out of range: the dataset has {len(ds)} clips", m["_path"])
-    c = ds[clip_index]
+    try:
+        c = ds[clip_index]
+    except CorruptClip as e:  # the command ran and found damaged data: a failure (1), as validate and verify say
+        click.echo(f"error: {e}", err=True)
+        sys.exit(1)
     meta = c["meta"]
     click.echo(f"clip {clip_index}: {meta['key']} (scene {meta['scene']}, camera {meta['camera']})")
     click.echo("available: " + json.dumps(meta["available"]))
