@@ -43,6 +43,13 @@ def test_quick_demo_end_to_end(tmp_path):
         assert last < first, (run, key, first, last)
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     assert metrics and (out / "eval" / "metrics.md").read_text().strip()
+    # what the README says the table shows
+    pooled = metrics["all"]
+    assert pooled["pose"]["model"]["ate"] < pooled["pose"]["static_camera"]["ate"]
+    assert pooled["video_depth"]["scene_blind_rows"]["scale"]["abs_rel"] < \
+        pooled["video_depth"]["model"]["scale"]["abs_rel"]
+    assert pooled["planning"]["constant_velocity"]["l2_avg"] < pooled["planning"]["model"]["l2_avg"]
+    assert "beats the static camera on ATE" in (REPO / "README.md").read_text()
 
     # a rerun skips every finished step
     r2 = subprocess.run(["bash", "-c", cmd], cwd=REPO, capture_output=True, text=True, timeout=300)

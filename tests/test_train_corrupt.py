@@ -138,6 +138,8 @@ def test_resumed_and_two_process_runs_log_the_straight_runs_losses(corrupt, tmp_
     ddp = _metrics(tmp_path / "ddp")
     for a, b in zip(ref, ddp):
         assert b["loss"] == pytest.approx(a["loss"], rel=1e-5), a["step"]
+        # the gradient (its norm before clipping): each rank's loss scaled by the clips read on all ranks
+        assert b["grad_norm"] == pytest.approx(a["grad_norm"], rel=1e-4), a["step"]
         assert b["corrupt_clips_total"] == a["corrupt_clips_total"]
     assert sorted(map(key, _skips(tmp_path / "ddp"))) == sorted(map(key, _skips(tmp_path / "one")))
 
