@@ -106,9 +106,10 @@ class ClipDataset:
             raise self._corrupt(i, name, "fails its CRC32 check (the shard is corrupt)")
         return data
 
-    def tar_member(self, i: int, name: str) -> tuple:
+    def tar_member(self, i: int, name: str, position=None) -> tuple:
         """(the member's name inside the tar, the clip's frame index or None) of clip ``i``'s member ``name``
-        (a clip-local name such as ``f2.jpg``, or ``segment.json``): what a user finds with ``tar tf``."""
+        (a clip-local name such as ``f2.jpg``, or ``segment.json``): what a user finds with ``tar tf``.
+        ``position``: clip ``i``'s place among its segment's clips, when the caller knows it."""
         seg = self.index.column("segment")[i].as_py()
         if name == SEGMENT_MEMBER:
             return f"{seg}.{name}", None
@@ -118,10 +119,12 @@ class ClipDataset:
             stored = clipfmt.image_member(a + frame) if name.endswith(".jpg") else clipfmt.depth_member(a + frame)
             return f"{seg}.{stored}", frame
         # a clip's own members are c<n>.*, n its place among the clips of its segment (contiguous index rows)
-        col, code, first = self.index.column("segment"), self._shard_codes[i], i
-        while first > 0 and self._shard_codes[first - 1] == code and col[first - 1].as_py() == seg:
-            first -= 1
-        return f"{seg}.{clip_member(i - first, name)}", None
+        if position is None:
+            col, code, first = self.index.column("segment"), self._shard_codes[i], i
+            while first > 0 and self._shard_codes[first - 1] == code and col[first - 1].as_py() == seg:
+                first -= 1
+            position = i - first
+        return f"{seg}.{clip_member(position, name)}", None
 
     def _corrupt(self, i: int, name, reason: str) -> CorruptClip:
         """The one-line error for clip ``i`` whose member ``name`` (clip-local; None: not located) is damaged."""

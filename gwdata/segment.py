@@ -232,7 +232,7 @@ class _IndexCRCs:
         out = {SEGMENT_MEMBER: (int(ds.index.column("segment_crc32")[first].as_py()), None, None)}
         for k in range(first, end):
             for j in range(ds._row_start[k], ds._row_start[k + 1]):
-                stored, frame = ds.tar_member(k, ds._vocab[ds._name_codes[j]])
+                stored, frame = ds.tar_member(k, ds._vocab[ds._name_codes[j]], position=k - first)
                 out.setdefault(stored.split(".", 1)[1], (int(ds._crc[j]), ds.keys[k], frame))
         return out
 
