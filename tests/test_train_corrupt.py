@@ -175,3 +175,20 @@ def test_a_worker_error_is_one_line(tiny_mix, tmp_path):
     assert "Traceback" not in r.output and "worker process" not in r.output
     last = r.output.splitlines()[-1]
     assert last == f"stopped at step 0 of 1 by an error: {shard}: shard is missing"
+
+
+def test_a_step_whose_every_clip_is_corrupt_does_not_step_the_optimiser(corrupt, tmp_path):
+    """Batch 1: a corrupt clip is the whole step. Its slot is filled from a neighbouring clip (weight 0), the step
+    logs no loss, the optimiser does not step (AdamW would still decay the weights) and it is no bad step."""
+    mix = corrupt[0]
+    out = tmp_path / "run"
+    steps = BAD_POSITION + 1
+    assert train(_spec(mix, "1", out, steps, batch_size=1)) == 0
+    empty = {r["step"] for r in _skips(out)}
+    assert steps in empty and len(empty) < steps
+    recs = {m["step"]: m for m in _metrics(out)}
+    assert all(recs[s]["loss"] is None and not recs[s]["skipped"] for s in empty)
+    assert all(isinstance(recs[s]["loss"], float) for s in set(recs) - empty)
+    state = ckpt.load_state(out / f"ckpt-{steps}")
+    assert {int(s["step"]) for s in state["optimizer"]["state"].values()} == {steps - len(empty)}
+    assert state["bad_streak"] == 0 and state["scheduler"]["step"] == steps

@@ -414,9 +414,8 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
                         rule = "--max-bad-clips" if spec.max_bad_clips is not None else \
                             f"the larger of {BAD_CLIPS_MIN} and 0.1 % of the clips read; see --max-bad-clips"
                         say(f"stopped at step {step} of {total}: {corrupt} corrupt clip{'s' if corrupt != 1 else ''} "
-                            f"skipped, over the budget "
-                            f"of {budget} ({rule}); they are listed in {out / SKIPPED}; check the data with gwdata "
-                            "manifest verify")
+                            f"skipped, over the budget of {budget} ({rule}); they are listed in {out / SKIPPED}; "
+                            "check the data with gwdata manifest verify")
                         code = EXIT_FAILED
                         break
                 sums, bad_keys = {}, []
@@ -459,8 +458,9 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
                     grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
                     bad = not math.isfinite(grad_norm)
                 lr = sched.lr
-                if not bad and n_clips > 0:  # a step whose every clip was skipped has nothing to learn from
-                    opt.step()
+                if not bad:
+                    if n_clips > 0:  # a step whose every clip was skipped as corrupt has nothing to learn from
+                        opt.step()
                     bad_streak = 0
                 else:
                     bad_streak += 1
