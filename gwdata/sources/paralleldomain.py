@@ -47,7 +47,7 @@ class ParallelDomainSource(dgp.DGPSource):
     info = SourceInfo(
         name="paralleldomain", version="1", ego_origin="box_bottom_centre", depth_kind="dense",
         default_camera=DEFAULT_CAMERA, cameras=PD4D_CAMERAS,
-        description="ParallelDomain / TRI DGP scene datasets, such as ParallelDomain-4D")
+        description="ParallelDomain / TRI DGP scene datasets (such as ParallelDomain-4D)")
 
     split_help = ("Split of scene_dataset.json to convert: train, val, test, train_overfit or 'all' "
                   "(default: all; a root without scene_dataset.json has no splits: leave --split out).")
