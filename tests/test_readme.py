@@ -18,7 +18,9 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 def readme_blocks() -> list:
     """The README's fenced shell blocks, as text."""
-    return re.findall(r"```(?:bash|sh|shell|console)?\n(.*?)```", README.read_text(), flags=re.S)
+    # each fence pair is matched whole, so the closing fence of a python block never opens a "shell" block
+    blocks = re.findall(r"^```(\w*)\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+    return [text for lang, text in blocks if lang in ("", "bash", "sh", "shell", "console")]
 
 
 def readme_commands() -> list:
