@@ -32,6 +32,7 @@ BUILTIN = {
     "mix": "mix:mix",
     "demo": "demo:demo",
     "validate": "validate:validate",
+    "view": "view:view",
 }
 ENTRY_POINT_GROUP = "gwdata.commands"
 
