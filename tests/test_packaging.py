@@ -51,7 +51,9 @@ def test_every_imported_package_is_declared_and_pinned():
     ranged = {_requirement_name(d) for d in project["dependencies"]}
     ranged |= {_requirement_name(d) for extra in project.get("optional-dependencies", {}).values() for d in extra}
     pins = {}
-    for line in (REPO / "requirements.txt").read_text().splitlines():
+    # requirements-view.txt pins the optional Rerun SDK (the view extra)
+    lines = [ln for f in ("requirements.txt", "requirements-view.txt") for ln in (REPO / f).read_text().splitlines()]
+    for line in lines:
         line = line.split("#", 1)[0].strip()
         if line:
             name, _, pinned = line.partition("==")
