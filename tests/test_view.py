@@ -20,7 +20,7 @@ from tests.clipfactory import make_clip
 if os.environ.get("CI") == "true":
     import rerun  # noqa: F401  (CI installs the view extra: a missing SDK fails here)
 else:
-    pytest.importorskip("rerun", reason="the optional Rerun SDK is not installed (pip install -r requirements-view.txt)")
+    pytest.importorskip("rerun", reason="no optional Rerun SDK (pip install -r requirements-view.txt)")
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -250,3 +250,16 @@ def test_checkpoint_predictions_are_logged_beside_the_truth(tiny_checkpoint, tin
     assert len(labels) == min(5, len(pred["scores"])) and labels[0] == f"p={pred['scores'][best]:.2f}"
     # the truth is still there beside the prediction
     assert rec.get(ent.frame_path(key, 0), "Pinhole:image_from_camera", frame=0) is not None
+
+
+def test_demo_ends_by_printing_view_commands_that_parse(tmp_path):
+    import shlex
+
+    from gwdata.commands.demo import view_lines
+    from tests.test_readme import parse_against_cli
+
+    cmds = [shlex.split(ln.split("gwdata ", 1)[1]) for ln in view_lines(tmp_path) if "gwdata view" in ln]
+    assert [c[1] for c in cmds] == [str(tmp_path / "manifests" / "demo.mix.json")] * 2
+    assert "--checkpoint" in cmds[1]
+    for c in cmds:
+        assert parse_against_cli(c).name == "view"

@@ -222,6 +222,14 @@ def summary_lines(out: Path, profile: Profile) -> list:
     return lines
 
 
+def view_lines(out: Path) -> list:
+    """How to look at the demo's mix, and the stage-3 model's predictions for it, in 3-D (gwdata view)."""
+    mix = out / "manifests" / "demo.mix.json"
+    return ["3-D view (Rerun; pip install -r requirements-view.txt first), each printing the rerun command to open it:",
+            f"  gwdata view {mix}",
+            f"  gwdata view {mix} --checkpoint {out / 'runs' / 'stage3'} --out view-demo-model.rrd"]
+
+
 @click.command()
 @click.option("--out", default="demo_out", show_default=True, type=click.Path(file_okay=False),
               help="Folder for everything the demo writes (raw data, datasets, mix, report, runs, metrics).")
@@ -245,6 +253,6 @@ def demo(out, quick, workers):
         click.echo(f"{head}\n  $ {step.command}")
         seconds = run_step(out, step)
         click.echo(f"  done in {seconds:.0f} s")
-    for line in summary_lines(out, profile):
+    for line in summary_lines(out, profile) + view_lines(out):
         click.echo(line)
     click.echo(f"demo finished in {time.monotonic() - t_start:.0f} s")
