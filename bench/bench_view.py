@@ -3,8 +3,8 @@
 the same clips through ``gwdata.open_dataset``, measured side by side in this one run.
 
 Fixture (written once under bench_out/view/): the synthetic world as OpenScene (sparse LiDAR depth, one log of
-20 frames at 2 Hz: 13 clips) and ParallelDomain (dense depth, 40 frames at 10 Hz: 5 chains), converted at the
-default 518x294. Per source, 10 clips evenly spaced through the index (``gwdata view --clips 10``).
+20 frames at 2 Hz: 13 clips) and ParallelDomain (dense depth, 60 frames at 10 Hz: 5 chains of 12 frames, 25
+clips), converted at the default 518x294. Per source, 10 clips evenly spaced through the index (``gwdata view --clips 10``).
 
 - ``size``: the .rrd bytes against (a) the clips' bytes in the shards, i.e. the members each clip reads (its 8
   JPEGs, 8 depth PNGs, meta and geometry; a frame shared by two clips counts twice, as the recording logs it
@@ -52,7 +52,7 @@ def fixture() -> dict:
     raw = {s: OUT / "raw" / s for s in folders}
     write_openscene(raw["openscene"], world, logs=[LogSpec("2021.05.12.22.00.38_veh-35_01008_01518", t0=2.0,
                                                            n_frames=20)], scale=0.3, render_cameras=("CAM_F0",))
-    write_paralleldomain(raw["paralleldomain"], world, scenes=1, scale=1.0, n_frames=40)
+    write_paralleldomain(raw["paralleldomain"], world, scenes=1, scale=1.0, n_frames=60)
     for s, out in folders.items():
         summary = convert(s, raw[s], out, ClipOptions(), {"split": None, "cameras": None}, workers=1,
                           progress=False, echo=lambda *a, **k: None)

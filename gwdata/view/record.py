@@ -185,10 +185,12 @@ def log_prediction(rr, rec, vc, pred: dict) -> None:
 
 
 def blueprint(keys: list):
-    """One 3-D view per clip (each clip's subtree in its own space), as tabs."""
+    """One 3-D view per clip (each clip's subtree in its own space), as tabs; the eye starts behind and above
+    the ego, looking ahead along its x axis (FLU)."""
     import rerun.blueprint as rrb
 
-    views = [rrb.Spatial3DView(origin=ent.clip_root(k), name=k) for k in keys]
+    eye = rrb.EyeControls3D(position=[-14.0, -9.0, 11.0], look_target=[18.0, 0.0, 0.0], eye_up=[0.0, 0.0, 1.0])
+    views = [rrb.Spatial3DView(origin=ent.clip_root(k), name=k, eye_controls=eye) for k in keys]
     return rrb.Blueprint(rrb.Tabs(*views) if len(views) > 1 else views[0], collapse_panels=True)
 
 
