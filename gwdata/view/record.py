@@ -205,7 +205,8 @@ def write_recording(sources: list, out, predictor=None, batch_size: int = 4, pro
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     keys = [s.dataset.keys[i] for s in sources for i in s.indices]
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"gwdata-view-{out.stem}")
+    # a fresh recording id per file: the viewer merges recordings that share one
+    rec = rr.RecordingStream(APPLICATION_ID)
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
     n = 0
