@@ -144,6 +144,11 @@ def test_trajectory_boxes_and_status_equal_the_clip(converted_view, tiny_mix):
     np.testing.assert_allclose(2 * np.arctan2(q[:, 2], q[:, 3]), b[:, 6], atol=1e-6)
     labels = rec.get(f"{root}/truth/agents", "Boxes3D:labels", frame=cur)
     assert [s.split()[0] for s in labels] == list(c["agents"]["categories"][valid])
+    # nuPlan's Pacifica footprint, centred 1.461 m ahead of OpenScene's rear-axle origin
+    assert meta["ego_origin"] == "rear_axle"
+    np.testing.assert_allclose(rec.get(f"{root}/truth/ego", "Boxes3D:centers", frame=cur), [[1.461, 0, 0]], atol=1e-6)
+    np.testing.assert_allclose(rec.get(f"{root}/truth/ego", "Boxes3D:half_sizes", frame=cur),
+                               [[5.176 / 2, 2.297 / 2, 1.777 / 2]], atol=1e-6)
     path = np.asarray(rec.get(f"{root}/truth/ego_path", "LineStrips3D:strips", frame=cur)[0])
     np.testing.assert_allclose(path, c["T_cur_ego"][:, :3, 3], atol=1e-5)
     vx = rec.get(f"{root}/truth/ego_status/vx", "Scalars:scalars", frame=cur)
