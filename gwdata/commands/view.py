@@ -12,7 +12,8 @@ import click
 @click.option("--clips", "per_source", default=4, show_default=True, type=click.IntRange(1),
               help="Clips per source, evenly spaced through its index.")
 @click.option("--clip", "keys", multiple=True, metavar="KEY",
-              help="Show this clip (repeatable; overrides --clips). Keys are listed by gwdata inspect.")
+              help="Show the clip with this key (repeatable; overrides --clips). gwdata inspect PATH --clip N "
+                   "prints clip N's key.")
 @click.option("--source", "only_sources", multiple=True, metavar="NAME",
               help="Only this source of a mix manifest (repeatable).")
 @click.option("--out", "out", default=None, type=click.Path(dir_okay=False),
@@ -48,5 +49,7 @@ def view(path, per_source, keys, only_sources, out, checkpoint, device):
     total = sum(len(s.indices) for s in sources)
     click.echo(f"view {path}: " + ", ".join(f"{s.name} {len(s.indices)} clips" for s in sources))
     res = write_recording(sources, out, predictor=predictor)
+    for s in sources:
+        click.echo(f"  {s.name}: " + " ".join(s.dataset.keys[i] for i in s.indices))
     click.echo(f"wrote {out} ({res['clips']} of {total} clips, {res['bytes'] / 1e6:.1f} MB); open it with:")
     click.echo(f"  rerun {out}")

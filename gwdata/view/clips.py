@@ -112,7 +112,8 @@ def choose(sources: list, per_source: int = 4, keys=(), only_sources=()) -> list
             found.update(k for k in wanted if k in lookup)
         missing = [k for k in wanted if k not in found]
         if missing:
-            raise GwdataError(f"--clip {', '.join(missing)}: no such clip key (see gwdata inspect for the keys)")
+            raise GwdataError(f"--clip {', '.join(missing)}: no such clip key "
+                              f"(gwdata inspect PATH --clip N prints clip N's key)")
     else:
         for s in sources:
             s.indices = evenly_spaced(len(s.dataset), per_source)
