@@ -268,3 +268,19 @@ def test_demo_ends_by_printing_view_commands_that_parse(tmp_path):
     assert "--checkpoint" in cmds[1]
     for c in cmds:
         assert parse_against_cli(c).name == "view"
+
+
+def test_the_installed_rerun_is_the_pinned_release():
+    """The reader above is written against one release's .rrd API: the pin, the extra and the install hint agree."""
+    import tomllib
+    from pathlib import Path
+
+    import rerun
+
+    from gwdata.view import INSTALL_HINT, RERUN_VERSION
+
+    repo = Path(__file__).resolve().parents[1]
+    assert rerun.__version__ == RERUN_VERSION and RERUN_VERSION in INSTALL_HINT
+    assert f"rerun-sdk=={RERUN_VERSION}" in (repo / "requirements-view.txt").read_text().split()
+    extras = tomllib.loads((repo / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert extras["view"] == [f"rerun-sdk=={RERUN_VERSION}"]
