@@ -120,12 +120,12 @@ def screenshot(rrd: Path, out: Path, wait_s: float, size=(1600, 1000)) -> None:
     if not rerun or not chromium:
         sys.exit("needs the rerun CLI (pip install -r requirements-view.txt) and chromium (apt-get install chromium)")
     web, grpc, devtools = free_port(), free_port(), free_port()
-    env = dict(os.environ, RERUN_ANALYTICS="0")  # no usage reports (there is no network here anyway)
+    # the rerun CLI may send anonymous usage data where a network is reachable; `rerun analytics disable` opts out
     procs = []
     with tempfile.TemporaryDirectory() as profile:
         try:
             procs.append(subprocess.Popen([rerun, "--web-viewer", "--web-viewer-port", str(web), "--port", str(grpc),
-                                           "--renderer", "webgl", str(rrd)], env=env, stdout=subprocess.DEVNULL,
+                                           "--renderer", "webgl", str(rrd)], stdout=subprocess.DEVNULL,
                                           stderr=subprocess.DEVNULL))
             wait_http(f"http://127.0.0.1:{web}/", 60)
             procs.append(subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
