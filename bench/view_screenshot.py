@@ -25,6 +25,7 @@ import base64
 import json
 import os
 import shutil
+import signal
 import socket
 import struct
 import subprocess
@@ -126,12 +127,13 @@ def screenshot(rrd: Path, out: Path, wait_s: float, size=(1600, 1000)) -> None:
         try:
             procs.append(subprocess.Popen([rerun, "--web-viewer", "--web-viewer-port", str(web), "--port", str(grpc),
                                            "--renderer", "webgl", str(rrd)], stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL))
+                                          stderr=subprocess.DEVNULL, start_new_session=True))
             wait_http(f"http://127.0.0.1:{web}/", 60)
             procs.append(subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
                                            f"--window-size={size[0]},{size[1]}",
                                            f"--remote-debugging-port={devtools}", "about:blank"],
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          start_new_session=True))
             pages = json.loads(wait_http(f"http://127.0.0.1:{devtools}/json", 60))
             page = next(p for p in pages if p["type"] == "page")
             dt = DevTools(page["webSocketDebuggerUrl"])
@@ -143,12 +145,18 @@ def screenshot(rrd: Path, out: Path, wait_s: float, size=(1600, 1000)) -> None:
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_bytes(png)
         finally:
+            # each was started in its own session: end the whole group (the `rerun` script runs the viewer binary
+            # as a child, Chromium its renderers)
             for p in reversed(procs):
-                p.terminate()
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+                for sig in (signal.SIGTERM, signal.SIGKILL):
+                    try:
+                        os.killpg(p.pid, sig)
+                        p.wait(10)
+                        break
+                    except ProcessLookupError:
+                        break
+                    except subprocess.TimeoutExpired:
+                        continue
     print(f"wrote {out} ({len(png):,} bytes)")
 
 
