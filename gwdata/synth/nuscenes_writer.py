@@ -110,9 +110,9 @@ def _filename(key: bool, channel: str, ts: int, ext: str) -> str:
 _STATE = {}
 
 
-def _init_state(world, cameras, images, azimuth_steps, origin_us, root):
+def _init_state(world, cameras, images, azimuth_steps, origin_us, root, channels=None):
     _STATE.update(world=world, cameras=cameras, images=images, azimuth_steps=azimuth_steps, origin_us=origin_us,
-                  root=root)
+                  root=root, channels=channels or LIDAR_CHANNELS)
 
 
 def _world_t(ts: int) -> float:
@@ -134,7 +134,7 @@ def _render_blob(job):
         assert ok
         Path(path).write_bytes(buf.tobytes())
     elif kind == "lidar":
-        pts = world.lidar_sweep(nuscenes_lidar_extrinsics(), t, channels=LIDAR_CHANNELS,
+        pts = world.lidar_sweep(nuscenes_lidar_extrinsics(), t, channels=_STATE["channels"],
                                 azimuth_steps=_STATE["azimuth_steps"])
         np.ascontiguousarray(pts, dtype="<f4").tofile(path)
     else:
@@ -232,7 +232,7 @@ def _count_inside(points_world, center, size, yaw) -> int:
 def write_nuscenes(root, world: World, scenes=None, version: str = "v1.0-mini", scale: float = 1.0,
                    cameras=None, images: str = "render", lidar_azimuth_steps: int = 1024, lidar_sweeps: int = 2,
                    camera_sweeps: int = 1, radar: bool = True, workers: int = 1,
-                   time_origin_us: int = TIME_ORIGIN_US) -> dict:
+                   time_origin_us: int = TIME_ORIGIN_US, lidar_channels: int = None) -> dict:
     """Write ``world`` as a nuScenes v1.0 dataset under ``root``.
 
     Args:
@@ -244,7 +244,9 @@ def write_nuscenes(root, world: World, scenes=None, version: str = "v1.0-mini", 
         cameras: channel names to write (default all six).
         images: 'render' (the world's view), 'flat' (uniform grey JPEGs: cheap, same geometry) or a collection
             of channel names to render (the others flat).
-        lidar_azimuth_steps: LiDAR azimuth resolution (32 rings).
+        lidar_azimuth_steps: LiDAR azimuth resolution.
+        lidar_channels: LiDAR rings over the same elevation range (default 32, the HDL-32E); fewer make a
+            sparser scan (the validator's tests need scenes with few depth edges).
         lidar_sweeps, camera_sweeps: non-key readings between consecutive keyframes (real rates: 9 and 5).
         radar: also write RADAR_FRONT keyframes (.pcd).
         workers: processes rendering blobs (fork).
@@ -350,7 +352,7 @@ def write_nuscenes(root, world: World, scenes=None, version: str = "v1.0-mini", 
         if spec.can:
             _can_files(root, world, spec.name, sample_ts[0] - 200_000, sample_ts[-1] + 200_000, time_origin_us)
 
-    _init_state(world, rig, images, lidar_azimuth_steps, time_origin_us, str(root))
+    _init_state(world, rig, images, lidar_azimuth_steps, time_origin_us, str(root), lidar_channels)
     if workers > 1:
         with mp.get_context("fork").Pool(workers) as pool:
             list(pool.imap_unordered(_render_blob, jobs, chunksize=1))
