@@ -144,7 +144,8 @@ def test_camera_clock_25ms_late_is_caught_by_alignment(ns518, clean518):
     late = run.sources[0].alignment["scene-0001/CAM_FRONT"]
     clean = clean518.sources[0].alignment["scene-0001/CAM_FRONT"]
     # the depth now belongs to a camera ~25 ms later than its image: the estimate moves by about that much
-    assert late.time_ci[0] > 0.02 and 0.015 < late.time_offset - clean.time_offset < 0.04
+    assert late.time_ci[0] > 0.01 and late.time_beats_zero >= 0.95
+    assert 0.015 < late.time_offset - clean.time_offset < 0.04
     assert run.exit_code == 1
 
 

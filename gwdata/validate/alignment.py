@@ -12,6 +12,12 @@ accumulated per scene and camera over all its frames (a 32-beam sweep leaves a f
 a 25 ms time offset moves them by 1-2 px, mostly radially, i.e. a zoom) into 16 blocks keyed by frame token,
 so the block bootstrap gives a 95 % confidence interval of the estimated shift and zoom. A correct clip peaks at
 zero; the reported shift/zoom is the correction that best moves the depth onto the image.
+
+A converter's timing or calibration mistake is systematic: it shows in every scene of a (source, camera). So
+each finished scene/camera keeps only a :class:`StreamRecord` (its 16 blocks' time curves, ~5.4 KB) and the
+time offset is judged on the estimate pooled per camera over every scene (:func:`pool`: a bootstrap over
+scenes, over the blocks of its scenes when it has fewer than :data:`MIN_SCENES_FOR_SCENE_BOOTSTRAP`). A scene
+whose own estimate disagrees with the pool is a warning naming it (:func:`disagreement`).
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from .sparse import SparseDepth
 
 BLOCKS = 16
 BOOTSTRAP = 200
+MIN_SCENES_FOR_SCENE_BOOTSTRAP = 4  # fewer scenes: resample the blocks of all of them
 MAX_EDGE_POINTS = 800
 
 
@@ -177,7 +184,16 @@ def frame_scores(image, depth, K, kind: str, th, motion=None, sparse=None) -> tu
         zq = np.maximum(Q[..., 2], 1e-3)
         tx = K[0, 0] * Q[..., 0] / zq + cx
         ty = K[1, 1] * Q[..., 1] / zq + cy
-        time_scores = _sample(G, tx, ty, n)
+        # the time curve: the gradient blurred by align_time_blur_px (a LiDAR edge point sits anywhere within the
+        # ~2.6 px between two returns, so an unblurred 1-px gradient ridge turns each point's curve into a spike
+        # train), and each point weighted by how far the searched offsets move it (a far point or one near the
+        # principal point of a forward-driving camera barely moves: its score says nothing about time)
+        Gt = cv2.GaussianBlur(G, (0, 0), th.align_time_blur_px) if th.align_time_blur_px > 0 else G
+        w = np.hypot(tx[-1] - tx[0], ty[-1] - ty[0])
+        if w.sum() > 1e-9:
+            vals = cv2.remap(Gt, np.ascontiguousarray(tx, dtype=np.float32), np.ascontiguousarray(ty, dtype=np.float32),
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+            time_scores = (vals * w[None]).sum(-1) * (n / w.sum())  # the frame keeps the weight of its n points
     return grid_scores, time_scores, n
 
 
@@ -232,6 +248,14 @@ class AlignmentAccumulator:
         return np.tensordot(w, self.tsums, axes=1) / max(n, 1.0)
 
 
+def _beats_zero(curves, times, t_hat) -> float:
+    """Share of bootstrap curves (B, D) that score higher at the estimate ``t_hat`` than at offset 0: a paired
+    test of "no offset" against the estimate, robust where the draws' peaks split between two modes."""
+    at = np.array([np.interp(t_hat, times, c) for c in curves])
+    zero = np.array([np.interp(0.0, times, c) for c in curves])
+    return float(np.mean(at > zero))
+
+
 def _peak(curve, axes):
     """Sub-grid argmax (sx, sy, zoom) of a score grid, parabolic along each axis; and whether it is interior
     (an axis searched at a single value is interior by definition)."""
@@ -280,6 +304,7 @@ class AlignmentEstimate:
     blocks: int
     time_offset: float = 0.0   # s: depth taken this long after its image (through the clip's own motion)
     time_ci: tuple = (-np.inf, np.inf)
+    time_beats_zero: float = 0.0  # share of bootstrap draws whose curve scores higher at the estimate than at 0
     time_interior: bool = True
     time_points: int = 0
     curve_shift_x: list = field(default_factory=list)   # score vs sx at sy = 0, zoom = 0
@@ -302,7 +327,7 @@ def estimate(acc: AlignmentAccumulator, th, seed: int = 0) -> AlignmentEstimate:
     (toff, _, _), tin = _peak(tcurve[:, None, None], taxes)
     nonempty = np.flatnonzero(acc.counts > 0)
     rng = np.random.default_rng(seed)
-    draws, tdraws = [], []
+    draws, tdraws, tbeat = [], [], 0.0
     if nonempty.size >= 4:  # all resamples at once: the same draws as one choice() per resample
         picks = rng.choice(nonempty, (BOOTSTRAP, nonempty.size))
         w = np.zeros((BOOTSTRAP, BLOCKS))
@@ -311,7 +336,9 @@ def estimate(acc: AlignmentAccumulator, th, seed: int = 0) -> AlignmentEstimate:
         curves = np.tensordot(w, acc.sums, axes=1) / n[:, None, None, None]
         draws = _peaks(curves, axes)[0]
         tn = np.maximum(w @ acc.tcounts, 1.0)
-        tdraws = _peaks((np.tensordot(w, acc.tsums, axes=1) / tn[:, None])[:, :, None, None], taxes)[0][:, 0]
+        tcurves = np.tensordot(w, acc.tsums, axes=1) / tn[:, None]
+        tdraws = _peaks(tcurves[:, :, None, None], taxes)[0][:, 0]
+        tbeat = _beats_zero(tcurves, times, toff)
     if len(draws):
         d = np.asarray(draws)
         lo, hi = np.percentile(d, 2.5, axis=0), np.percentile(d, 97.5, axis=0)
@@ -325,49 +352,178 @@ def estimate(acc: AlignmentAccumulator, th, seed: int = 0) -> AlignmentEstimate:
     return AlignmentEstimate(
         shift=(float(sx), float(sy)), zoom=float(z), shift_ci=(ci[0], ci[1]), zoom_ci=ci[2],
         contrast=float(curve.max()), score_at_zero=float(curve[i0]), interior=bool(interior), points=acc.points,
-        frames=acc.frames, blocks=int(nonempty.size), time_offset=float(toff), time_ci=tci,
+        frames=acc.frames, blocks=int(nonempty.size), time_offset=float(toff), time_ci=tci, time_beats_zero=tbeat,
         time_interior=bool(tin), time_points=int(acc.tcounts.sum()), curve_shift_x=curve[:, i0[1], i0[2]].tolist(),
         curve_zoom=curve[i0[0], i0[1], :].tolist(), curve_time=tcurve.tolist())
 
 
-def verdict(est: AlignmentEstimate, th, width: int):
-    """(status, reason) of one scene/camera estimate for images ``width`` pixels wide."""
+def scene_verdict(est: AlignmentEstimate, th, width: int):
+    """(status, figure, reason) of one scene/camera estimate for images ``width`` pixels wide. The time offset
+    and the edge score are judged on the camera's pool (:func:`pooled_verdict`); a scene is judged here only on
+    what its own edges measure well: shift and zoom for dense depth (``align_judge_shift_zoom``). ``figure``:
+    the worst share of the shift/zoom limits (at most 1.0 where the CI holds 0), None where not judged."""
     from .findings import FAIL, PASS, WARN
-    where = (f"time offset {1000 * est.time_offset:+.1f} ms [95% CI {1000 * est.time_ci[0]:+.1f}, "
-             f"{1000 * est.time_ci[1]:+.1f}], shift ({est.shift[0]:+.2f}, {est.shift[1]:+.2f}) px, zoom "
-             f"{est.zoom:+.2%} [95% CI {est.zoom_ci[0]:+.2%}, {est.zoom_ci[1]:+.2%}], edge score {est.contrast:.2f} "
-             f"over {est.points} edge points in {est.frames} frames")
-    if est.points < th.align_min_edge_points:
-        return WARN, f"too few depth-edge points for a verdict ({where})"
-    if width < th.align_min_width_px:
-        return WARN, f"images {width} px wide are too small for a sub-pixel verdict ({where})"
+    where = (f"time offset {_ms(est.time_offset)} ms [95% CI {_ms(est.time_ci[0])}, {_ms(est.time_ci[1])}], "
+             f"shift ({est.shift[0]:+.2f}, {est.shift[1]:+.2f}) px, zoom {est.zoom:+.2%} [95% CI "
+             f"{est.zoom_ci[0]:+.2%}, {est.zoom_ci[1]:+.2%}], edge score {est.contrast:.2f} over {est.points} edge "
+             f"points in {est.frames} frames")
+    if (not th.align_judge_shift_zoom or est.points < th.align_min_edge_points or width < th.align_min_width_px
+            or est.contrast < th.align_min_contrast):
+        return PASS, None, where
     zoom_max = th.align_zoom_max_px / (width / 2)
-    if est.contrast < th.align_min_contrast:
-        return FAIL, f"depth edges do not follow image edges ({where})"
 
     def off(value, ci, limit):
-        return abs(value) > limit and not (ci[0] <= 0 <= ci[1])
+        return abs(value) > limit and _ci_excludes(ci, 0.0)
 
-    bad = []
-    if est.time_points >= th.align_min_edge_points:
-        if not est.time_interior:
-            bad.append("time offset beyond the searched range")
-        elif off(est.time_offset, est.time_ci, th.align_time_max_s):
-            bad.append("time offset between depth and image")
-    if th.align_judge_shift_zoom:
-        if not est.interior:
-            bad.append("best shift/zoom at the edge of the searched range")
-        bad += [name for name, v, ci, lim in (("x shift", est.shift[0], est.shift_ci[0], th.align_shift_max_px),
-                                              ("y shift", est.shift[1], est.shift_ci[1], th.align_shift_max_px),
-                                              ("zoom", est.zoom, est.zoom_ci, zoom_max))
-                if off(v, ci, lim)]
+    parts = (("x shift", est.shift[0], est.shift_ci[0], th.align_shift_max_px),
+             ("y shift", est.shift[1], est.shift_ci[1], th.align_shift_max_px), ("zoom", est.zoom, est.zoom_ci, zoom_max))
+    figure = max(abs(v) / lim if _ci_excludes(ci, 0.0) else min(abs(v) / lim, 1.0) for _, v, ci, lim in parts)
+    bad = [] if est.interior else ["best shift/zoom at the edge of the searched range"]
+    bad += [name for name, v, ci, lim in parts if off(v, ci, lim)]
     if bad:
-        return FAIL, f"depth is misaligned with the image: {', '.join(bad)} ({where})"
+        return FAIL, max(figure, 1.0 + 1e-9), f"depth is misaligned with the image: {', '.join(bad)} ({where})"
+    if figure > th.near_threshold:
+        return WARN, figure, f"shift/zoom near a threshold ({where})"
+    return PASS, figure, where
+
+
+@dataclass
+class StreamRecord:
+    """What stays of one scene/camera once its estimate is made: the blocks' summed time curves (BLOCKS, D),
+    their edge-point counts (BLOCKS,), and the point-weighted edge score at the best shift/zoom. Its size is
+    fixed (16 x 41 floats for the default time grid, ~5.4 KB), so the pool grows with the scenes, not the frames.
+    """
+    scene: str
+    camera: str
+    tsums: np.ndarray
+    tcounts: np.ndarray
+    contrast: float
+    points: int
+    frames: int
+
+    @classmethod
+    def of(cls, stream: str, acc: AlignmentAccumulator, est: AlignmentEstimate) -> "StreamRecord":
+        scene, _, camera = stream.rpartition("/")
+        return cls(scene, camera, acc.tsums.copy(), acc.tcounts.copy(), est.contrast, est.points, est.frames)
+
+
+@dataclass
+class PooledEstimate:
+    """The time offset of one (source, camera) pooled over its scenes, with a 95 % bootstrap CI."""
+    camera: str
+    scenes: int
+    unit: str               # what the bootstrap resampled: "scenes" or "blocks"
+    time_offset: float
+    time_ci: tuple
+    time_beats_zero: float  # share of bootstrap draws scoring higher at the estimate than at 0
+    time_interior: bool
+    time_points: int
+    points: int
+    frames: int
+    contrast: float         # point-weighted mean of the scenes' edge scores at their best shift/zoom
+    curve_time: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def pool(records: list, th, seed: int = 0) -> PooledEstimate:
+    """Pool the time curves of one camera's scenes (``records``) and bootstrap the peak: over scenes when
+    there are at least :data:`MIN_SCENES_FOR_SCENE_BOOTSTRAP`, else over the non-empty blocks of all of them."""
+    times = time_grid(th)
+    taxes = (times, np.zeros(1), np.zeros(1))
+    if len(records) >= MIN_SCENES_FOR_SCENE_BOOTSTRAP:
+        units_s = np.stack([r.tsums.sum(0) for r in records])
+        units_n = np.array([r.tcounts.sum() for r in records], dtype=np.float64)
+        unit = "scenes"
+    else:
+        units_s = np.concatenate([r.tsums for r in records])
+        units_n = np.concatenate([r.tcounts for r in records]).astype(np.float64)
+        unit = "blocks"
+    total_n = float(units_n.sum())
+    tcurve = units_s.sum(0) / max(total_n, 1.0)
+    (toff, _, _), tin = _peak(tcurve[:, None, None], taxes)
+    live = np.flatnonzero(units_n > 0)
+    tci, beat = (-np.inf, np.inf), 0.0
+    if live.size >= 4 or (unit == "scenes" and live.size >= 2):
+        rng = np.random.default_rng(seed)
+        picks = rng.choice(live, (BOOTSTRAP, live.size))
+        w = np.zeros((BOOTSTRAP, units_n.size))
+        np.add.at(w, (np.arange(BOOTSTRAP)[:, None], picks), 1.0)
+        curves = (w @ units_s) / np.maximum(w @ units_n, 1.0)[:, None]
+        draws = _peaks(curves[:, :, None, None], taxes)[0][:, 0]
+        tci = (float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5)))
+        beat = _beats_zero(curves, times, toff)
+    pts = np.array([r.points for r in records], dtype=np.float64)
+    contrast = float((pts * [r.contrast for r in records]).sum() / max(pts.sum(), 1.0))
+    return PooledEstimate(camera=records[0].camera, scenes=len(records), unit=unit, time_offset=float(toff),
+                          time_ci=tci, time_beats_zero=beat, time_interior=bool(tin), time_points=int(total_n), points=int(pts.sum()),
+                          frames=int(sum(r.frames for r in records)), contrast=contrast, curve_time=tcurve.tolist())
+
+
+def _ci_excludes(ci, value) -> bool:
+    return not (ci[0] <= value <= ci[1])
+
+
+def _ms(v) -> str:
+    return f"{1000 * v:+.1f}"
+
+
+def pooled_verdict(p: PooledEstimate, th, width: int):
+    """(status, figure, reason) of one camera's pooled estimate for images ``width`` pixels wide. ``figure``:
+    the worst share of a judged limit (time offset / its threshold, the edge-score minimum / the edge score;
+    a time offset whose CI holds 0 counts at most 1.0), None without a verdict; status ``skip`` where the check
+    cannot judge at this width."""
+    from .findings import FAIL, PASS, SKIP, WARN
+    where = (f"time offset {_ms(p.time_offset)} ms [95% CI {_ms(p.time_ci[0])}, {_ms(p.time_ci[1])}] against "
+             f"{1000 * th.align_time_max_s:.0f} ms, beats 0 in {p.time_beats_zero:.0%} of draws, edge score {p.contrast:.2f} (min {th.align_min_contrast}), "
+             f"{p.time_points} edge points in {p.frames} frames of {p.scenes} scene(s), CI over {p.unit}")
+    if width < th.align_min_width_px:
+        return SKIP, None, f"not judged at {width} px (sub-pixel effects dominate below {th.align_min_width_px} px; {where})"
+    if p.points < th.align_min_edge_points:
+        return WARN, None, f"too few depth-edge points for a verdict ({where})"
+    share_c = th.align_min_contrast / max(p.contrast, 1e-9)
+    share_t = abs(p.time_offset) / th.align_time_max_s
+    if p.time_points < th.align_min_edge_points:
+        share_t = 0.0
+    elif p.time_beats_zero < th.align_time_beat_share:
+        share_t = min(share_t, 1.0)
+    figure = max(share_c, share_t)
+    if p.contrast < th.align_min_contrast:
+        return FAIL, figure, f"depth edges do not follow image edges ({where})"
+    if p.time_points >= th.align_min_edge_points:
+        if not p.time_interior:
+            return FAIL, max(figure, 1.0 + 1e-9), f"time offset beyond the searched range ({where})"
+        if abs(p.time_offset) > th.align_time_max_s and p.time_beats_zero >= th.align_time_beat_share:
+            return FAIL, figure, f"depth is misaligned with the image: time offset between depth and image ({where})"
     near = th.near_threshold
-    close = abs(est.time_offset) > near * th.align_time_max_s or est.contrast < th.align_min_contrast / near
-    if th.align_judge_shift_zoom:
-        close |= (abs(est.shift[0]) > near * th.align_shift_max_px or abs(est.shift[1]) > near * th.align_shift_max_px
-                  or abs(est.zoom) > near * zoom_max)
-    if close:
-        return WARN, f"alignment near a threshold ({where})"
-    return PASS, where
+    if abs(p.time_offset) > near * th.align_time_max_s or p.contrast < th.align_min_contrast / near:
+        return WARN, figure, f"alignment near a threshold ({where})"
+    return PASS, figure, where
+
+
+def disagreement(rec: StreamRecord, est: AlignmentEstimate, p: PooledEstimate, th, seed: int = 0):
+    """A reason when one scene's time offset disagrees with its camera's pool, else None: the scene's estimate is
+    beyond the threshold, and in ``align_time_beat_share`` of a bootstrap over the scene's blocks its curve
+    scores higher at its own estimate than at the pooled one (and than at 0): the paired test the pool's verdict
+    uses against 0, which a split percentile CI of a short scene's peak does not give."""
+    if p.scenes < 2 or est.time_points < th.align_min_edge_points / 4 or abs(est.time_offset) <= th.align_time_max_s:
+        return None
+    live = np.flatnonzero(rec.tcounts > 0)
+    if live.size < 4:
+        return None
+    rng = np.random.default_rng(seed)
+    picks = rng.choice(live, (BOOTSTRAP, live.size))
+    w = np.zeros((BOOTSTRAP, rec.tcounts.size))
+    np.add.at(w, (np.arange(BOOTSTRAP)[:, None], picks), 1.0)
+    curves = (w @ rec.tsums) / np.maximum(w @ rec.tcounts, 1.0)[:, None]
+    times = time_grid(th)
+    at = np.array([np.interp(est.time_offset, times, c) for c in curves])
+    ref = np.array([np.interp(p.time_offset, times, c) for c in curves])
+    zero = np.array([np.interp(0.0, times, c) for c in curves])
+    share = float(min(np.mean(at > ref), np.mean(at > zero)))
+    if share < th.align_time_beat_share:
+        return None
+    return (f"this scene's time offset {_ms(est.time_offset)} ms [95% CI {_ms(est.time_ci[0])}, "
+            f"{_ms(est.time_ci[1])}] beats the {p.scenes}-scene pool of {p.camera} ({_ms(p.time_offset)} ms) in "
+            f"{share:.0%} of draws: one log worth a look")

@@ -51,9 +51,9 @@ CATALOG = {
                                 "share of the tolerance", 1.0, "max"),
     "geometry.chain_heading": ("geometry", "heading against the direction of travel (after the lever-arm fit)",
                                "residual rad", "heading_residual_rad", "max"),
-    "geometry.alignment": ("geometry", "depth edges coincide with image edges; estimated shift and zoom per "
-                                       "scene and camera (95 % CI)", "edge score at best", "align_min_contrast",
-                           "min"),
+    "geometry.alignment": ("geometry", "depth edges coincide with image edges; time offset pooled per camera over "
+                                       "the scenes, shift and zoom per scene (95 % CI)",
+                           "share of the limit (time offset, edge score; dense: shift, zoom)", 1.0, "max"),
 }
 
 

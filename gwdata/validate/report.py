@@ -47,6 +47,7 @@ def summary_dict(run) -> dict:
                      decode_s=round(r.decode_s, 3), check_s=round(r.check_s, 3),
                      checks={k: c.to_dict() for k, c in r.checks.items()},
                      alignment={k: e.to_dict() for k, e in s.alignment.items()},
+                     alignment_pooled={k: p.to_dict() for k, p in s.pooled.items()},
                      histograms={"depth_m": r.depth_hist.to_dict(), "warp_residual": r.warp_hist.to_dict()},
                      thresholds={k: v for k, v in thresholds_for(s.depth_kind).__dict__.items()})
         else:
@@ -97,6 +98,9 @@ def text_summary(summary: dict) -> str:
             parts = [f"{k.split('.', 1)[1]} {c['status']}" for k, c in checks.items() if c["level"] == level]
             lines.append(f"  {level:9s} " + ", ".join(parts))
         for k, c in checks.items():
+            for n in c["notes"]:
+                if n.startswith("not judged at"):  # neither a warning nor a failure, also under --strict
+                    lines.append(f"  NOT JUDGED {k}: {n}"[:220])
             if c["status"] not in (FAIL, WARN):
                 continue
             n_fail, n_warn = c["counts"][FAIL], c["counts"][WARN]
@@ -211,24 +215,45 @@ def histograms(src) -> str:
 
 
 def alignment_curves(src, max_streams: int = 6) -> str:
+    """Edge score against x shift, zoom and time offset per scene/camera, and each camera's pooled time curve
+    (the judged one) with its estimate, 95 % CI band and the threshold lines."""
     import matplotlib.pyplot as plt
     th = thresholds_for(src.depth_kind)
     shifts, _, zooms = alignment.grid(th)
     times = alignment.time_grid(th)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
+    fig.subplots_adjust(wspace=0.35)
+    judged = "judged" if th.align_judge_shift_zoom else "reported, not judged"
     for stream in list(src.alignment)[:max_streams]:
         e = src.alignment[stream]
         axes[0].plot(shifts, e.curve_shift_x, "o-", ms=3, label=stream)
         axes[1].plot(zooms * 100, e.curve_zoom, "o-", ms=3, label=stream)
         if e.time_points:
-            axes[2].plot(times * 1000, e.curve_time, "o-", ms=2, label=stream)
+            axes[2].plot(times * 1000, e.curve_time, "o-", ms=2, lw=0.8, alpha=0.5, label=stream)
+    for cam, p in src.pooled.items():
+        if not p.time_points:
+            continue
+        axes[2].plot(times * 1000, p.curve_time, "k-", lw=2, label=f"{cam} pooled (judged)")
+        lo = 1000 * p.time_ci[0] if np.isfinite(p.time_ci[0]) else 1000 * times[0]
+        hi = 1000 * p.time_ci[1] if np.isfinite(p.time_ci[1]) else 1000 * times[-1]
+        axes[2].axvspan(lo, hi, color="tab:blue", alpha=0.15, label="pooled 95% CI")
+        axes[2].axvline(1000 * p.time_offset, color="tab:blue", lw=1.5, label=f"estimate {1000 * p.time_offset:+.1f} ms")
+    for x in (-th.align_time_max_s, th.align_time_max_s):
+        axes[2].axvline(1000 * x, color="tab:red", ls="--", lw=1)
+    axes[2].plot([], [], color="tab:red", ls="--", label=f"threshold ±{1000 * th.align_time_max_s:.0f} ms")
+    for x in (-th.align_shift_max_px, th.align_shift_max_px):
+        axes[0].axvline(x, color="tab:red", ls="--", lw=1)
+    axes[0].set_title(f"x shift ({judged})", fontsize=9)
+    axes[1].set_title(f"zoom ({judged})", fontsize=9)
+    axes[2].set_title("time offset (judged on the pool)", fontsize=9)
     axes[0].set_xlabel("x shift of the depth (px)")
     axes[1].set_xlabel("zoom of the depth (%)")
-    axes[2].set_xlabel("depth taken after the image (ms, through the clip's motion)")
+    axes[2].set_xlabel("depth taken after the image (ms)")
+    axes[0].set_ylabel("edge score (1 = random)")
     for ax in axes:
         ax.axvline(0, color="k", lw=0.5)
-        ax.set_ylabel("edge score (1 = random)")
-    axes[0].legend(fontsize=6)
+    axes[0].legend(fontsize=6, loc="lower center")
+    axes[2].legend(fontsize=6, loc="lower right", framealpha=0.6)
     return _png(fig)
 
 
@@ -237,7 +262,8 @@ def alignment_curves(src, max_streams: int = 6) -> str:
 _CSS = ("body{font-family:sans-serif;font-size:13px;margin:18px;max-width:1200px}"
         "table{border-collapse:collapse;margin:8px 0}td,th{border:1px solid #ccc;padding:2px 6px;text-align:left}"
         ".pass{color:#176617}.warn{color:#a66a00}.fail{color:#b00000;font-weight:bold}.skip{color:#777}"
-        "img{max-width:100%}h2{border-bottom:2px solid #444}pre{background:#f4f4f4;padding:8px;overflow:auto}")
+        "img{max-width:100%}h2{border-bottom:2px solid #444}"
+        "pre{background:#f4f4f4;padding:8px;white-space:pre-wrap;overflow-wrap:anywhere}")
 
 
 def _cls(st):
@@ -258,14 +284,29 @@ def _checks_table(checks: dict) -> str:
     return "<table>" + "".join(rows) + "</table>"
 
 
-def _alignment_table(al: dict) -> str:
-    rows = ["<tr><th>scene/camera</th><th>shift x px [95% CI]</th><th>shift y px [95% CI]</th>"
-            "<th>zoom % [95% CI]</th><th>edge score</th><th>edge points</th><th>frames</th></tr>"]
-    for k, e in al.items():
+def _ci_ms(v, ci) -> str:
+    return f"{1000 * v:+.1f} [{1000 * ci[0]:+.1f}, {1000 * ci[1]:+.1f}]"
+
+
+def _alignment_table(src) -> str:
+    """Per camera the pooled (judged) time offset, then each scene's estimates; shift and zoom marked "not
+    judged" where the source kind does not judge them."""
+    th = thresholds_for(src.depth_kind)
+    thr = f"±{1000 * th.align_time_max_s:.0f} ms"
+    nj = "" if th.align_judge_shift_zoom else " <i>(not judged)</i>"
+    rows = [f"<tr><th>scene/camera</th><th>time offset ms [95% CI], threshold {thr}</th><th>shift x px [95% CI]"
+            f"</th><th>shift y px [95% CI]</th><th>zoom % [95% CI]</th><th>edge score (min {th.align_min_contrast})"
+            "</th><th>edge points</th><th>frames</th></tr>"]
+    for cam, p in src.pooled.items():
+        rows.append(f"<tr><td><b>{html.escape(cam)} pooled over {p.scenes} scene(s), CI over {p.unit}</b></td>"
+                    f"<td><b>{_ci_ms(p.time_offset, p.time_ci)}</b></td><td>-</td><td>-</td><td>-</td>"
+                    f"<td>{p.contrast:.2f}</td><td>{p.points}</td><td>{p.frames}</td></tr>")
+    for k, e in src.alignment.items():
         rows.append(
-            f"<tr><td>{html.escape(k)}</td><td>{e.shift[0]:+.2f} [{e.shift_ci[0][0]:+.2f}, {e.shift_ci[0][1]:+.2f}]"
-            f"</td><td>{e.shift[1]:+.2f} [{e.shift_ci[1][0]:+.2f}, {e.shift_ci[1][1]:+.2f}]</td><td>"
-            f"{100 * e.zoom:+.2f} [{100 * e.zoom_ci[0]:+.2f}, {100 * e.zoom_ci[1]:+.2f}]</td><td>{e.contrast:.2f}"
+            f"<tr><td>{html.escape(k)}</td><td>{_ci_ms(e.time_offset, e.time_ci)}</td>"
+            f"<td>{e.shift[0]:+.2f} [{e.shift_ci[0][0]:+.2f}, {e.shift_ci[0][1]:+.2f}]{nj}"
+            f"</td><td>{e.shift[1]:+.2f} [{e.shift_ci[1][0]:+.2f}, {e.shift_ci[1][1]:+.2f}]{nj}</td><td>"
+            f"{100 * e.zoom:+.2f} [{100 * e.zoom_ci[0]:+.2f}, {100 * e.zoom_ci[1]:+.2f}]{nj}</td><td>{e.contrast:.2f}"
             f"</td><td>{e.points}</td><td>{e.frames}</td></tr>")
     return "<table>" + "".join(rows) + "</table>"
 
@@ -297,7 +338,7 @@ def report_html(run, summary: dict) -> str:
             parts.append("<h3>Bird's-eye view</h3>" + _img(birds_eye(clip), "bird's-eye view"))
         parts.append("<h3>Histograms</h3>" + _img(histograms(src), "histograms"))
         if src.alignment:
-            parts.append("<h3>Image-depth alignment</h3>" + _alignment_table(src.alignment)
+            parts.append("<h3>Image-depth alignment</h3>" + _alignment_table(src)
                          + _img(alignment_curves(src), "alignment curves"))
     if run.mix:
         parts.append("<h2>Mix</h2>" + _checks_table(summary["mix"]["checks"]))

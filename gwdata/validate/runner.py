@@ -21,7 +21,7 @@ from ..manifest import MANIFEST_NAME, load_index, load_manifest
 from ..threads import one_blas_thread
 from . import alignment, integrity
 from .catalog import new_checks
-from .findings import FAIL, PASS, WARN, Check
+from .findings import FAIL, PASS, SKIP, WARN, Check
 from .scan import ChunkResult, scan_job
 from .thresholds import thresholds_for
 
@@ -39,6 +39,8 @@ class Source:
     depth_kind: str = "lidar"
     result: ChunkResult = None
     alignment: dict = field(default_factory=dict)   # "scene/camera" -> AlignmentEstimate
+    align_records: dict = field(default_factory=dict)  # camera -> [StreamRecord] (fixed size per scene)
+    pooled: dict = field(default_factory=dict)      # camera -> PooledEstimate
     checked: list = field(default_factory=list)     # clip indices checked
     hashed: list = field(default_factory=list)      # shard paths hashed
     error: str = None                               # the source could not be read at all
@@ -218,19 +220,46 @@ def validate_source(src: Source, clips=None, seed: int = 0, workers: int = 1, pr
             done = max(job["indices"])
             _alignment_verdicts(src, th, [k for k in result.align if last.get(k, -1) <= done])
     _alignment_verdicts(src, th, list(result.align))
+    _pooled_verdicts(src, th)
     src.seconds = time.monotonic() - t0
 
 
 def _alignment_verdicts(src: Source, th, streams):
-    """Estimate, judge and drop the score grids of ``streams`` (scene/camera keys whose clips are all merged)."""
+    """Estimate and drop the score grids of ``streams`` (scene/camera keys whose clips are all merged); keep each
+    one's fixed-size :class:`~gwdata.validate.alignment.StreamRecord` for the camera's pool."""
+    for stream in sorted(streams):
+        acc = src.result.align.pop(stream)
+        est = alignment.estimate(acc, th)
+        src.alignment[stream] = est
+        rec = alignment.StreamRecord.of(stream, acc, est)
+        src.align_records.setdefault(rec.camera, []).append(rec)
+
+
+def _pooled_verdicts(src: Source, th):
+    """Judge each camera's pooled time offset and edge score, then each scene: dense shift/zoom, and whether its
+    own time offset disagrees with the pool (a warning naming the scene)."""
     chk = src.result.checks["geometry.alignment"]
     widths = {f[4][1] for f in src.result.formats}
     width = min(widths) if widths else 0
-    for stream in sorted(streams):
-        est = alignment.estimate(src.result.align.pop(stream), th)
-        src.alignment[stream] = est
-        st, reason = alignment.verdict(est, th, width)
-        chk.add(stream, st, est.contrast if est.points >= th.align_min_edge_points else None, reason)
+    for camera in sorted(src.align_records):
+        records = src.align_records[camera]
+        p = src.pooled[camera] = alignment.pool(records, th)
+        st, fig, reason = alignment.pooled_verdict(p, th, width)
+        if st == SKIP:
+            chk.note(f"not judged at {width} px: images narrower than {th.align_min_width_px} px get the "
+                     "estimates but no verdict (neither a warning nor a failure)")
+        chk.add(f"{camera} (pooled over {p.scenes} scene{'s' if p.scenes != 1 else ''})", st, fig, reason)
+        for rec in records:
+            stream = f"{rec.scene}/{rec.camera}"
+            est = src.alignment[stream]
+            if st == SKIP:
+                chk.add(stream, SKIP)
+                continue
+            sst, sfig, sreason = alignment.scene_verdict(est, th, width)
+            why = alignment.disagreement(rec, est, p, th) if sst != FAIL else None
+            if why:
+                sst, sreason = WARN, f"{why} ({sreason})"
+            chk.add(stream, sst, sfig, sreason)
 
 
 def _mix_checks(mix_path: Path, sources: list) -> dict:

@@ -71,9 +71,9 @@ class Thresholds:
 
     # ---- image-depth alignment (per scene and camera, accumulated over frames)
     align_depth_step: float = 0.1            # a depth edge: the neighbour is this much (relative) farther
-    align_min_edge_points: int = 300         # fewer depth-edge points in a scene/camera: no verdict (warning)
-    align_min_contrast: float = 1.6          # edge score at the best alignment (1.0 = edges land at random;
-                                             # clean synthetic data 1.9-2.7)
+    align_min_edge_points: int = 120         # fewer depth-edge points pooled for a camera: no verdict (warning)
+    align_min_contrast: float = 1.3          # edge score at the best alignment (1.0 = edges land at random;
+                                             # clean sparse 40-keyframe scenes 1.73-2.46, denser ones 1.9-2.7)
     align_shift_max_px: float = 1.0          # |estimated shift| beyond this, with a CI excluding 0, fails
     align_zoom_max_px: float = 1.5           # |zoom| x W / 2 (displacement at the image border) beyond this fails
     align_min_width_px: int = 200            # narrower images get the estimates but no verdict (sub-pixel effects
@@ -82,7 +82,10 @@ class Thresholds:
     align_estimate_y: bool = False           # lidar: scan-line edges are vertical structures, blind to y shifts
     align_zoom_grid: tuple = (-0.04, 0.04, 0.005)  # searched zooms (start, stop, step)
     align_time_grid: tuple = (-0.1, 0.1, 0.005)   # searched depth-after-image time offsets, s
-    align_time_max_s: float = 0.020          # |estimated time offset| beyond this, with a CI excluding 0, fails
+    align_time_max_s: float = 0.020          # |estimated time offset| beyond this, scoring higher than offset 0
+                                             # in align_time_beat_share of the bootstrap draws, fails
+    align_time_beat_share: float = 0.95      # one-sided: the estimate beats "no offset" in this share of draws
+    align_time_blur_px: float = 1.0          # Gaussian sigma of the gradient the time curve samples
     align_frame_share: int = 1               # score every n-th stored frame (by token hash)
     align_judge_shift_zoom: bool = False     # lidar: shift/zoom are reported only (moving agents and few edges
                                              # leave false peaks); the time offset is judged
@@ -104,7 +107,7 @@ _DENSE = replace(
     warp_min_points=200,
     warp_max_points=20000,                   # the ~10000-pixel grid decides
     align_min_edge_points=500,
-    align_min_contrast=1.6,
+    align_min_contrast=1.6,                  # clean dense data 2.6
     align_shift_max_px=0.5,
     align_zoom_max_px=0.75,
     align_estimate_y=True,
