@@ -88,3 +88,28 @@ def test_fault_in_one_scene_warns_naming_it(sparse):
     assert [o[1] for o in chk.offenders] == ["scene-0001-b/CAM_FRONT"]
     assert "scene-0001-b" in chk.offenders[0][1] and "pool" in chk.offenders[0][2]
     assert _alignment(out, strict=True)[0].exit_code == 1
+
+
+def test_report_is_self_contained_and_shows_the_failing_figure(sparse, tmp_path):
+    import base64
+    import re
+
+    import cv2
+    import numpy as np
+
+    from gwdata.validate.report import write_report
+
+    run, src, chk = _alignment(convert_ns(sparse["late"], sparse["base"] / "report_late"))
+    summary = write_report(run, tmp_path)
+    page = (tmp_path / "report.html").read_text()
+    # no external reference: no URL, no script, no stylesheet or image fetched from elsewhere
+    assert not re.search(r"https?://|<script|<link|@import|url\(", page)
+    srcs = re.findall(r'src="([^"]+)"', page)
+    assert len(srcs) >= 5 and all(s.startswith("data:image/png;base64,") for s in srcs)
+    for s in srcs:  # every embedded image decodes
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(s.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None and img.shape[0] > 50 and img.shape[1] > 50
+    row = summary["sources"][0]["checks"]["geometry.alignment"]
+    assert row["status"] == "fail" and row["margin"] < 1.0  # the row shows the failing figure
+    assert "time offset ms [95% CI], threshold ±20 ms" in page and "(not judged)" in page
+    assert "zoomed crop" in page and "href='#src0'" in page

@@ -82,6 +82,14 @@ def _fmt(v) -> str:
     return f"{v:.3g}" if (a >= 1e-3 and a < 1e4) or a == 0 else f"{v:.2e}"
 
 
+def _clip(text: str, n: int) -> str:
+    """``text`` cut to at most n characters at a word boundary, marked with an ellipsis."""
+    if len(text) <= n:
+        return text
+    cut = text[:n - 2]
+    return (cut[:cut.rfind(" ")] if " " in cut.strip() else cut) + " …"
+
+
 def text_summary(summary: dict) -> str:
     """The one-screen summary: a verdict line, one line per source and level, then each warning or failure."""
     lines = [f"gwdata validate {summary['path']}: {summary['status'].upper()} (exit {summary['exit_code']}"
@@ -100,7 +108,7 @@ def text_summary(summary: dict) -> str:
         for k, c in checks.items():
             for n in c["notes"]:
                 if n.startswith("not judged at"):  # neither a warning nor a failure, also under --strict
-                    lines.append(f"  NOT JUDGED {k}: {n}"[:220])
+                    lines.append(_clip(f"  NOT JUDGED {k}: {n}", 220))
             if c["status"] not in (FAIL, WARN):
                 continue
             n_fail, n_warn = c["counts"][FAIL], c["counts"][WARN]
@@ -108,7 +116,7 @@ def text_summary(summary: dict) -> str:
                 if c["worst"] is not None and c["threshold"] is not None else ""
             lines.append(f"  {c['status'].upper()} {k}: {n_fail} failed, {n_warn} warned{fig}")
             for o in [o for o in c["offending"] if o["status"] == c["status"]][:MAX_TEXT_OFFENDERS]:
-                lines.append(f"      {o['item']}: {o['reason']}"[:220])
+                lines.append(_clip(f"      {o['item']}: {o['reason']}", 220))
     if "mix" in summary:
         for k, c in summary["mix"]["checks"].items():
             lines.append(f"mix {k}: {c['status']}" + "".join(f"; {o['reason']}" for o in c["offending"][:2])
@@ -163,8 +171,67 @@ def contact_sheet(clip) -> str:
             v, u = np.nonzero(d > 0)
             ax.scatter(u, v, c=d[v, u], s=1.5, cmap="turbo", vmin=0, vmax=vmax, linewidths=0)
         role = "obs" if k < meta["n_obs"] else "fut"
-        ax.set_title(f"f{k} ({role}) {meta['frame_tokens'][k][:10]}", fontsize=7)
+        ts = meta.get("timestamps_us") or []
+        when = f" {(ts[k] - ts[meta['n_obs'] - 1]) / 1000:+.0f} ms" if len(ts) == F else ""
+        tok = str(meta["frame_tokens"][k])
+        ax.set_title(f"f{k} ({role}){when} ...{tok[-8:]}", fontsize=7)  # token tails differ, heads may not
+    sm = plt.cm.ScalarMappable(cmap="turbo", norm=plt.Normalize(0, vmax))
+    fig.colorbar(sm, ax=axes.ravel().tolist(), fraction=0.02, pad=0.01).set_label("depth (m)", fontsize=7)
     fig.suptitle(f"{meta['key']}: depth 0-{vmax:.0f} m (turbo)", fontsize=8)
+    return _png(fig)
+
+
+def edge_crop(clip, est, kind: str, size: int = 128) -> str:
+    """A ``size`` x ``size`` crop at the stored resolution around the densest depth edges of the clip's current
+    frame: the depth drawn as points over the image as stored, and beside it the same points moved by the
+    estimated time offset (through the clip's motion) - the correction the estimate proposes. About 3.5 times
+    enlarged, nearest-neighbour, with a depth colour bar: a 1-2 px misalignment of LiDAR edges is visible."""
+    import matplotlib.pyplot as plt
+    from .scan import _motion
+    meta = clip["meta"]
+    k = meta["n_obs"] - 1
+    img, depth, K = clip["images"][k], clip["depth"][k], np.asarray(clip["intrinsics"][k], np.float64)
+    th = thresholds_for(kind)
+    x, y, z = alignment.depth_edges(depth, kind, th)
+    H, W = depth.shape
+    c = min(size, H, W)
+    if x.size == 0:
+        return ""
+    # the crop holding the most edge points (a coarse grid of candidate corners)
+    best, corner = -1, (0, 0)
+    for y0 in range(0, max(H - c, 0) + 1, max(c // 4, 1)):
+        for x0 in range(0, max(W - c, 0) + 1, max(c // 4, 1)):
+            n = int(np.count_nonzero((x >= x0) & (x < x0 + c) & (y >= y0) & (y < y0 + c)))
+            if n > best:
+                best, corner = n, (x0, y0)
+    x0, y0 = corner
+    v, u = np.nonzero(depth[y0:y0 + c, x0:x0 + c] > 0)
+    d = depth[y0:y0 + c, x0:x0 + c][v, u].astype(np.float64)
+    vmax = float(np.percentile(d, 95)) if d.size else 1.0
+    motion = _motion(clip, k)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.6))
+    panels = [(u.astype(np.float64), v.astype(np.float64), "depth as stored")]
+    if motion is not None and est is not None:
+        M, dt = motion
+        uu, vv = u + x0, v + y0
+        P = np.stack([(uu - K[0, 2]) / K[0, 0] * d, (vv - K[1, 2]) / K[1, 1] * d, d], 1)
+        R, t = alignment._fractional(M, np.array([est.time_offset / dt]))
+        Q = (P - t[0]) @ R[0]
+        zq = np.maximum(Q[:, 2], 1e-3)
+        panels.append((K[0, 0] * Q[:, 0] / zq + K[0, 2] - x0, K[1, 1] * Q[:, 1] / zq + K[1, 2] - y0,
+                       f"moved by the estimated {1000 * est.time_offset:+.1f} ms"))
+    for ax, (pu, pv, title) in zip(axes, panels):
+        ax.imshow(img[y0:y0 + c, x0:x0 + c], interpolation="nearest")
+        sc = ax.scatter(pu, pv, c=d, s=6, cmap="turbo", vmin=0, vmax=vmax, linewidths=0)
+        ax.set_title(title, fontsize=8)
+        ax.set_xlim(-0.5, c - 0.5)
+        ax.set_ylim(c - 0.5, -0.5)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    for ax in axes[len(panels):]:
+        ax.axis("off")
+    fig.colorbar(sc, ax=list(axes), fraction=0.03, pad=0.02).set_label("depth (m)", fontsize=8)
+    fig.suptitle(f"{meta['key']} frame f{k}: {c}x{c} px at ({x0}, {y0}), the densest depth edges", fontsize=8)
     return _png(fig)
 
 
@@ -193,7 +260,7 @@ def birds_eye(clip) -> str:
     ax.set_xlabel("left  <-  y (m, current ego)  ->  right")
     ax.set_ylabel("x forward (m)")
     ax.set_aspect("equal")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)  # off the points
     ax.set_title("point maps fused through T_cur_ego T_ego_cam (colour = frame)", fontsize=8)
     return _png(fig)
 
@@ -204,10 +271,12 @@ def histograms(src) -> str:
     for ax, h, label in ((axes[0], src.result.depth_hist, "depth (m)"),
                          (axes[1], src.result.warp_hist, "warp residual |dz| / z")):
         e, c = h.edges, h.counts
-        ax.bar(e[:-1], c, width=np.diff(e), align="edge", color="tab:blue")
-        ax.set_xscale("symlog", linthresh=e[1])
+        # the first bin [0, e1) would draw as a block across the linear part of the axis: its count goes in a label
+        ax.bar(e[1:-1], c[1:], width=np.diff(e[1:]), align="edge", color="tab:blue")
+        ax.set_xscale("log")
+        ax.text(0.02, 0.95, f"below {e[1]:g}: {int(c[0])}", transform=ax.transAxes, fontsize=7, va="top")
         ax.set_xlabel(label)
-        ax.set_ylabel("pixels" if "depth" in label else "points")
+        ax.set_ylabel("pixels" if "depth" in label else "points", labelpad=2)
     th = thresholds_for(src.depth_kind)
     axes[1].axvline(th.warp_inlier_rel, color="red", ls="--", lw=1, label="inlier tolerance")
     axes[1].legend(fontsize=7)
@@ -253,7 +322,7 @@ def alignment_curves(src, max_streams: int = 6) -> str:
     for ax in axes:
         ax.axvline(0, color="k", lw=0.5)
     axes[0].legend(fontsize=6, loc="lower center")
-    axes[2].legend(fontsize=6, loc="lower right", framealpha=0.6)
+    axes[2].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)  # off the curves
     return _png(fig)
 
 
@@ -276,7 +345,7 @@ def _checks_table(checks: dict) -> str:
     for k, c in checks.items():
         cnt = c["counts"]
         first = c["offending"][0] if c["offending"] else None
-        off = html.escape(f"{first['item']}: {first['reason']}"[:300]) if first else ""
+        off = html.escape(_clip(f"{first['item']}: {first['reason']}", 300)) if first else ""
         rows.append(f"<tr><td>{k}</td><td>{_cls(c['status'])}</td><td>{cnt[PASS]}/{cnt[WARN]}/{cnt[FAIL]}</td>"
                     f"<td>{html.escape(c['figure'] or '')}</td><td>{_fmt(c['worst'])}</td><td>{_fmt(c['median'])}"
                     f"</td><td>{_fmt(c['threshold'])}</td><td>{_fmt(c['margin'])}</td><td>{html.escape(c['what'])}"
@@ -311,6 +380,25 @@ def _alignment_table(src) -> str:
     return "<table>" + "".join(rows) + "</table>"
 
 
+def threshold_words() -> dict:
+    """{threshold name: what it means}, from the comments beside each field in thresholds.py (one place)."""
+    import inspect
+    import re
+    from . import thresholds
+    src = inspect.getsource(thresholds.Thresholds)
+    out, last = {}, None
+    for line in src.splitlines():
+        m = re.match(r"\s+(\w+):\s*[\w.]+\s*=.*?#\s*(.*)$", line)
+        if m:
+            last = m.group(1)
+            out[last] = m.group(2).strip()
+        elif last and re.match(r"\s+#\s*(.*)$", line) and not line.strip().startswith("# ----"):
+            out[last] += " " + line.strip().lstrip("#").strip()
+        elif not line.strip() or line.strip().startswith("# ----"):
+            last = None
+    return out
+
+
 def _img(uri: str, alt: str) -> str:
     return f'<p><img alt="{html.escape(alt)}" src="{uri}"></p>'
 
@@ -321,9 +409,12 @@ def report_html(run, summary: dict) -> str:
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>gwdata validate {html.escape(run.name)}"
              f"</title><style>{_CSS}</style></head><body>",
              f"<h1>gwdata validate: {html.escape(run.name)} {_cls(summary['status'])}</h1>",
+             "<ul class='toc'>" + "".join(f"<li><a href='#src{i}'>{html.escape(s['name'])}</a> {_cls(s['status'])}</li>"
+                                          for i, s in enumerate(summary["sources"]))
+             + ("<li><a href='#mix'>mix</a></li>" if run.mix else "") + "<li><a href='#thresholds'>thresholds</a></li></ul>",
              f"<pre>{html.escape(text_summary(summary))}</pre>"]
-    for src, s in zip(run.sources, summary["sources"]):
-        parts.append(f"<h2>{html.escape(src.name)} {_cls(s['status'])}</h2>")
+    for i, (src, s) in enumerate(zip(run.sources, summary["sources"])):
+        parts.append(f"<h2 id='src{i}'>{html.escape(src.name)} {_cls(s['status'])}</h2>")
         if src.error or src.result is None:
             parts.append(f"<p>{html.escape(src.error or 'not checked')}</p>")
             continue
@@ -340,11 +431,19 @@ def report_html(run, summary: dict) -> str:
         if src.alignment:
             parts.append("<h3>Image-depth alignment</h3>" + _alignment_table(src)
                          + _img(alignment_curves(src), "alignment curves"))
+            if clip is not None:
+                stream = f"{clip['meta']['scene']}/{clip['meta']['camera']}"
+                crop = edge_crop(clip, src.alignment.get(stream), src.depth_kind)
+                if crop:
+                    parts.append(_img(crop, "zoomed crop of the densest depth edges"))
     if run.mix:
-        parts.append("<h2>Mix</h2>" + _checks_table(summary["mix"]["checks"]))
+        parts.append("<h2 id='mix'>Mix</h2>" + _checks_table(summary["mix"]["checks"]))
+    words = threshold_words()
     rows = "".join(f"<tr><td>{n}</td><td>{_fmt(a) if not isinstance(a, (bool, tuple)) else a}</td>"
-                   f"<td>{_fmt(b) if not isinstance(b, (bool, tuple)) else b}</td></tr>" for n, a, b in as_table())
-    parts.append(f"<h2>Thresholds</h2><table><tr><th>name</th><th>lidar</th><th>dense</th></tr>{rows}</table>")
+                   f"<td>{_fmt(b) if not isinstance(b, (bool, tuple)) else b}</td><td>{html.escape(words.get(n, ''))}"
+                   "</td></tr>" for n, a, b in as_table())
+    parts.append("<h2 id='thresholds'>Thresholds</h2><table><tr><th>name</th><th>lidar</th><th>dense</th>"
+                 f"<th>meaning</th></tr>{rows}</table>")
     parts.append("</body></html>")
     return "\n".join(parts)
 

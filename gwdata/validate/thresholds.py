@@ -24,19 +24,19 @@ class Thresholds:
 
     # ---- values: depth per available frame
     depth_density_min: float = 0.002         # share of pixels with depth
-    depth_density_max: float = 1.0
+    depth_density_max: float = 1.0           # ... and at most this share
     depth_min_m: float = 0.1                 # smallest valid depth
     depth_median_min_m: float = 2.0          # median of the valid depths: mm / cm / inverse depth land far off
-    depth_median_max_m: float = 150.0
+    depth_median_max_m: float = 150.0        # ... and at most this
     # ---- values: intrinsics
-    fov_w_min_deg: float = 15.0
-    fov_w_max_deg: float = 170.0
+    fov_w_min_deg: float = 15.0              # horizontal field of view at least this
+    fov_w_max_deg: float = 170.0             # ... and at most this
     aspect_tolerance: float = 0.05           # |fy / fx - 1|: square pixels up to 5 %
     principal_point_margin_px: float = 0.5   # inside [-0.5, W - 0.5] (pixel-centre convention)
     fov_vs_focal_rel: float = 1e-4           # pose_enc FoV against the focal lengths of ``intrinsics`` (float32)
     # ---- values: pose encoding and time
     pose_enc_translation_m: float = 1e-4     # decoded pose_enc against rel_pose (float32 storage of t)
-    pose_enc_rotation_rad: float = 2e-5
+    pose_enc_rotation_rad: float = 2e-5      # ... and its rotation, rad
     step_tolerance: float = 0.2              # |dt - step| / step between consecutive clip frames (the converter's)
     # ---- values: vehicle limits (finite differences of T_cur_ego at the clip step, and ego_status)
     speed_max: float = 70.0                  # m/s (250 km/h)
@@ -46,7 +46,7 @@ class Thresholds:
     # ---- values: camera mounting (T_ego_cam)
     camera_down_max_deg: float = 30.0        # angle between the camera's y axis and ego -z (cameras are upright)
     camera_height_min_m: float = 0.0         # camera above the ego origin (origins sit at most ~0.5 m above ground)
-    camera_height_max_m: float = 4.0
+    camera_height_max_m: float = 4.0         # ... and at most this high
 
     # ---- warp consistency (frame t-1's point map through rel_pose into frame t)
     warp_inlier_rel: float = 0.05            # a point agrees when |z_warped - z_t| / z_t is below this
@@ -59,7 +59,7 @@ class Thresholds:
 
     # ---- chain consistency
     chain_translation_m: float = 1e-5        # rel_pose against inv(T_ego_cam_t) inv(T_cur_ego_t) T_cur_ego_t-1 T_ego_cam_t-1
-    chain_rotation_rad: float = 1e-6
+    chain_rotation_rad: float = 1e-6         # ... and its rotation, rad
     trajectory_position_m: float = 0.02      # trajectory against T_cur_ego of the future frames
     trajectory_heading_rad: float = 2e-3     # (covers the zyx / pyquaternion heading conventions)
     velocity_abs: float = 0.5                # ego_status (vx, vy) against central differences of T_cur_ego, m/s
@@ -91,7 +91,7 @@ class Thresholds:
                                              # leave false peaks); the time offset is judged
 
     # ---- warnings: a figure this close to its threshold (share of the threshold) is a warning
-    near_threshold: float = 0.8
+    near_threshold: float = 0.8              # a figure past this share of its threshold warns
 
 
 _LIDAR = Thresholds()
