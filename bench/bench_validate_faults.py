@@ -10,6 +10,12 @@ Faults, each made at its origin on the synthetic world:
 
 For every size it prints which checks failed and the headline figures, and at the end the smallest size caught
 per fault. Usage: python bench/bench_validate_faults.py [--out bench_out/validate_faults] [--quick]
+
+``--alignment``: instead, the alignment sweep on sparse scenes (tests/align_scenes.py: CAM_FRONT at 518, a
+6-ring LiDAR): camera time offset 5-40 ms (the camera's ego pose taken that long after the image) and CAM_FRONT
+calibration yaw 0.1-2 deg, on one 40-keyframe scene (World seed 8) and on a 10-scene dataset (World seed 0, ten
+14-keyframe scenes); it prints the pooled time offset and the geometry.alignment status per size. The clean
+false-alarm count over 10 seeds is bench/bench_validate_align.py's.
 """
 
 from __future__ import annotations
@@ -54,7 +60,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="bench_out/validate_faults")
     ap.add_argument("--quick", action="store_true", help="fewer sizes per fault")
+    ap.add_argument("--alignment", action="store_true", help="the sparse-scene alignment sweep only")
     args = ap.parse_args()
+    if args.alignment:
+        return alignment_sweep(Path(args.out))
 
     from gwdata import geometry
     from gwdata.assembly import ClipOptions, StreamAssembler
@@ -189,6 +198,44 @@ def main():
             print(f"| {fault} | {tried} | {last['size']} | {', '.join(last['failed'])} |")
         else:
             print(f"| {fault} | {tried} | none | - |")
+
+
+def alignment_sweep(out: Path):
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from gwdata.validate import validate
+    from tests.align_scenes import convert_ns, late_camera_copy, write_scenes, yawed_camera_copy
+
+    out.mkdir(parents=True, exist_ok=True)
+    sets = {"one 40-keyframe scene": (out / "raw_s8", 8, [("scene-0001", 1.0, 40)]),
+            "10 scenes of 14 keyframes": (out / "raw10", 0,
+                                          [(f"scene-{k + 1:04d}", 1.0 + 6.5 * k, 14) for k in range(10)])}
+    table = []
+    for name, (raw, seed, scenes) in sets.items():
+        write_scenes(raw, seed, scenes)
+        faults = [("time offset (ms)", ms, lambda r, d, ms=ms: late_camera_copy(r, d, ms * 1000))
+                  for ms in (0, 5, 10, 15, 20, 25, 30, 40)]
+        faults += [("calibration yaw (deg)", deg, lambda r, d, deg=deg: yawed_camera_copy(r, d, deg))
+                   for deg in (0.1, 0.25, 0.5, 1.0, 2.0)]
+        for fault, size, edit in faults:
+            conv = convert_ns(edit(raw, out / "al_edit") if size else raw, out / "al_out")
+            run = validate(conv, workers=2, progress=False)
+            src = run.sources[0]
+            p = src.pooled["CAM_FRONT"]
+            st = src.result.checks["geometry.alignment"].status
+            row = (name, fault, size, st, 1000 * p.time_offset, [1000 * v for v in p.time_ci], p.time_beats_zero,
+                   p.contrast, p.time_points)
+            table.append(row)
+            print(f"{name} | {fault} {size}: {st}, pooled {row[4]:+.1f} ms [{row[5][0]:+.1f}, {row[5][1]:+.1f}], "
+                  f"beats 0 in {row[6]:.0%}, edge score {row[7]:.2f}, {row[8]} edge points", flush=True)
+    print("\n| data | fault | smallest caught (fail) | sizes tried |")
+    print("|---|---|---|---|")
+    for name in sets:
+        for fault in ("time offset (ms)", "calibration yaw (deg)"):
+            rows = [r for r in table if r[0] == name and r[1] == fault and r[2]]
+            caught = [r[2] for r in rows if r[3] == "fail"]
+            print(f"| {name} | {fault} | {min(caught) if caught else 'none'} | "
+                  + ", ".join(f"{r[2]}: {r[3]}" for r in rows) + " |")
 
 
 if __name__ == "__main__":

@@ -122,3 +122,21 @@ def convert_ns(raw: Path, out: Path, width: int = 518, workers: int = 2, **opts)
                 workers=workers, progress=False, echo=lambda *a: None)
     assert s.manifest is not None and not s.errors, s.lines()
     return out
+
+
+def yawed_camera_copy(raw: Path, dst: Path, deg: float) -> Path:
+    """A copy of raw nuScenes ``raw`` whose CAM_FRONT calibration is turned by ``deg`` about the ego z axis (a
+    calibration error: the images were taken with the true mounting)."""
+    import numpy as np
+
+    from gwdata import geometry
+
+    names = ("calibrated_sensor", "sensor")
+    folder, tb = _copy_tables(raw, dst, names)
+    sensor = {r["token"]: r["channel"] for r in tb["sensor"]}
+    for c in tb["calibrated_sensor"]:
+        if sensor[c["sensor_token"]] == "CAM_FRONT":
+            R = geometry.rotation_z(np.radians(deg)) @ geometry.quat_wxyz_to_matrix(c["rotation"])
+            c["rotation"] = [float(x) for x in geometry.matrix_to_quat_wxyz(R)]
+    _write_tables(folder, tb)
+    return dst
