@@ -35,15 +35,21 @@ class Profile:
     scenes: int
     synth_scale: float
     steps: dict = field(default_factory=dict)
+    # per-source raw scale where the default would leave the native frames smaller than ``size``: ParallelDomain's
+    # 640 x 480 rig at 0.25 is 160 x 120, which the converter would upscale to 224 x 126; its depth resampling then
+    # falls back to the nearest native pixel on steep ground, a +-2-4 % staircase the warp check counts as
+    # outliers (inlier share 0.78-0.83, a warning on clean data). Native frames at least as large as the output,
+    # as real data always are, keep it at 0.9+ (docs/validation.md)
+    source_scale: dict = field(default_factory=dict)
     lr: float = 2e-3
     lr_stage3: float = 1e-4
     warmup_steps: int = 2
 
 
 FULL = Profile(size="224x126", scenes=2, synth_scale=0.25,
-               steps={"1": 30, "2-world": 24, "2-plan": 30, "3": 16})
+               steps={"1": 30, "2-world": 24, "2-plan": 30, "3": 16}, source_scale={"paralleldomain": 0.5})
 QUICK = Profile(size="112x56", scenes=1, synth_scale=0.125,
-                steps={"1": 24, "2-world": 16, "2-plan": 16, "3": 8})
+                steps={"1": 24, "2-world": 16, "2-plan": 16, "3": 8}, source_scale={"paralleldomain": 0.1875})
 
 
 @dataclass
@@ -71,7 +77,7 @@ def plan_steps(out: Path, profile: Profile, workers: int) -> list:
     steps = []
     for s in SOURCES:
         steps.append(Step(f"synth-{s}", ["synth", s, "--out", raw / s, "--scenes", profile.scenes,
-                                         "--scale", profile.synth_scale],
+                                         "--scale", profile.source_scale.get(s, profile.synth_scale)],
                           f"write the synthetic world in {s}'s native layout"))
     for s in SOURCES:
         steps.append(Step(f"convert-{s}", ["convert", s, "--root", raw / s, "--out", data / s, "--size", profile.size,
