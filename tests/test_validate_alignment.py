@@ -113,3 +113,14 @@ def test_report_is_self_contained_and_shows_the_failing_figure(sparse, tmp_path)
     assert row["status"] == "fail" and row["margin"] < 1.0  # the row shows the failing figure
     assert "time offset ms [95% CI], threshold ±20 ms" in page and "(not judged)" in page
     assert "zoomed crop" in page and "href='#src0'" in page
+
+
+def test_below_200_px_is_not_judged_even_under_strict(tiny_mix):
+    # the four tiny datasets are 112 px wide: the alignment is reported "not judged at 112 px" once per source,
+    # which is neither a warning nor a failure, so --strict still passes
+    run = validate(tiny_mix.mix, clips=3, workers=2, progress=False, strict=True)
+    for src in run.sources:
+        chk = src.result.checks["geometry.alignment"]
+        assert chk.status == "skip" and chk.counts["warn"] == chk.counts["fail"] == 0
+        assert [n for n in chk.notes if n.startswith("not judged at 112 px")]
+    assert run.status == "pass" and run.exit_code == 0
