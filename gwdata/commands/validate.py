@@ -26,7 +26,9 @@ import click
 @click.option("--workers", type=click.IntRange(min=1), default=None,
               help="Processes checking clips in parallel [default: all CPUs].")
 @click.option("--strict", is_flag=True, help="Warnings fail too (a figure near its threshold, data flagged "
-                                             "unavailable, too little signal for a verdict).")
+                                             "unavailable, too little signal for a verdict, a scene whose "
+                                             "alignment disagrees with its camera's pool); a check that cannot "
+                                             "judge at the image size ('not judged') still passes.")
 @click.option("--json", "as_json", is_flag=True,
               help="Also print summary.json to stdout (the text summary then goes to stderr).")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bars on stderr.")
