@@ -182,8 +182,8 @@ def contact_sheet(clip) -> str:
 
 
 def edge_crop(clip, est, kind: str, size: int = 128) -> str:
-    """A ``size`` x ``size`` crop at the stored resolution around the densest depth edges of the clip's current
-    frame: the depth drawn as points over the image as stored, and beside it the same points moved by the
+    """A ``size`` x ``size`` crop at the stored resolution of the clip's current frame where the estimated time
+    offset moves the depth edges most (the densest edges without an estimate): the depth drawn as points over the image as stored, and beside it the same points moved by the
     estimated time offset (through the clip's motion) - the correction the estimate proposes. About 3.5 times
     enlarged, nearest-neighbour, with a depth colour bar: a 1-2 px misalignment of LiDAR edges is visible."""
     import matplotlib.pyplot as plt
@@ -197,18 +197,28 @@ def edge_crop(clip, est, kind: str, size: int = 128) -> str:
     c = min(size, H, W)
     if x.size == 0:
         return ""
-    # the crop holding the most edge points (a coarse grid of candidate corners)
-    best, corner = -1, (0, 0)
+    motion = _motion(clip, k)
+    weight = np.ones(x.size)
+    if motion is not None and est is not None and abs(est.time_offset) > 0:
+        # where the estimated offset moves the edges most (near edges away from the principal point): there a
+        # misalignment shows
+        M, dt = motion
+        P = np.stack([(x - K[0, 2]) / K[0, 0] * z, (y - K[1, 2]) / K[1, 1] * z, z], 1)
+        R, t = alignment._fractional(M, np.array([est.time_offset / dt]))
+        Q = (P - t[0]) @ R[0]
+        zq = np.maximum(Q[:, 2], 1e-3)
+        weight = np.hypot(K[0, 0] * Q[:, 0] / zq + K[0, 2] - x, K[1, 1] * Q[:, 1] / zq + K[1, 2] - y) + 0.1
+    # the crop holding the most edge displacement (the most edge points without an estimate), on a coarse grid
+    best, corner = -1.0, (0, 0)
     for y0 in range(0, max(H - c, 0) + 1, max(c // 4, 1)):
         for x0 in range(0, max(W - c, 0) + 1, max(c // 4, 1)):
-            n = int(np.count_nonzero((x >= x0) & (x < x0 + c) & (y >= y0) & (y < y0 + c)))
+            n = float(weight[(x >= x0) & (x < x0 + c) & (y >= y0) & (y < y0 + c)].sum())
             if n > best:
                 best, corner = n, (x0, y0)
     x0, y0 = corner
     v, u = np.nonzero(depth[y0:y0 + c, x0:x0 + c] > 0)
     d = depth[y0:y0 + c, x0:x0 + c][v, u].astype(np.float64)
     vmax = float(np.percentile(d, 95)) if d.size else 1.0
-    motion = _motion(clip, k)
     fig, axes = plt.subplots(1, 2, figsize=(13, 6.6))
     panels = [(u.astype(np.float64), v.astype(np.float64), "depth as stored")]
     if motion is not None and est is not None:
@@ -222,7 +232,7 @@ def edge_crop(clip, est, kind: str, size: int = 128) -> str:
                        f"moved by the estimated {1000 * est.time_offset:+.1f} ms"))
     for ax, (pu, pv, title) in zip(axes, panels):
         ax.imshow(img[y0:y0 + c, x0:x0 + c], interpolation="nearest")
-        sc = ax.scatter(pu, pv, c=d, s=6, cmap="turbo", vmin=0, vmax=vmax, linewidths=0)
+        sc = ax.scatter(pu, pv, c=d, s=10, cmap="turbo", vmin=0, vmax=vmax, linewidths=0)
         ax.set_title(title, fontsize=8)
         ax.set_xlim(-0.5, c - 0.5)
         ax.set_ylim(c - 0.5, -0.5)
@@ -231,7 +241,8 @@ def edge_crop(clip, est, kind: str, size: int = 128) -> str:
     for ax in axes[len(panels):]:
         ax.axis("off")
     fig.colorbar(sc, ax=list(axes), fraction=0.03, pad=0.02).set_label("depth (m)", fontsize=8)
-    fig.suptitle(f"{meta['key']} frame f{k}: {c}x{c} px at ({x0}, {y0}), the densest depth edges", fontsize=8)
+    fig.suptitle(f"{meta['key']} frame f{k}: {c}x{c} px at ({x0}, {y0}), where the estimate moves the depth edges "
+                 "most", fontsize=8)
     return _png(fig)
 
 
