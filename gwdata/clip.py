@@ -11,6 +11,9 @@ A clip's members, as this module encodes and decodes them (names inside the clip
 - ``f<i>.jpg``           frame i's RGB image, JPEG quality 95; absent when the image is unavailable.
 - ``f<i>.depth.png``     frame i's depth as 16-bit PNG in 1/256 m (0 = unknown, at most 255.996 m); absent
                          when depth is unavailable.
+- ``map.npz``            optional: the drivable-area polygons around the current ego pose, in the current ego
+                         frame (:mod:`gwdata.drivable`'s packed arrays); present only when ``meta.available.map``
+                         is true (a clip without it, e.g. converted before maps existed, has no ``map`` flag).
 
 In the shards these members live inside segments (:mod:`gwdata.segment`): each frame is stored once and the
 per-clip index maps the clip's member names onto the segment's. Point maps are not stored: they are the stored
@@ -32,7 +35,9 @@ from . import geometry
 SCHEMA_VERSION = "gwdata.clip/2"
 V1_SCHEMA_VERSION = "gwdata.clip/1"  # every frame stored in every clip; no longer read (reconvert)
 CLIP_KEYS = ("meta", "images", "depth", "points", "intrinsics", "T_ego_cam", "rel_pose", "pose_enc",
-             "T_cur_ego", "trajectory", "ego_status", "ego_status_valid", "agents")
+             "T_cur_ego", "trajectory", "ego_status", "ego_status_valid", "agents", "map")
+MAP_MEMBER = "map.npz"
+MAP_ARRAYS = ("vertices", "ring_start", "ring_polygon", "layer", "id")  # gwdata.drivable's packed layout
 PER_FRAME_FIELDS = ("images", "depth", "points")
 GEOM_ARRAYS = ("intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory", "ego_status",
                "ego_status_valid", "agents_boxes", "agents_valid", "agents_track_ids", "agents_categories")
@@ -55,6 +60,11 @@ def sanitize_key(key: str) -> str:
     if not out:
         raise ValueError("empty clip key")
     return out
+
+
+def has_map(meta: dict) -> bool:
+    """Whether a clip holds its drivable area (``available.map``; absent means false)."""
+    return bool((meta.get("available") or {}).get("map", False))
 
 
 def image_member(i: int) -> str:
@@ -289,6 +299,11 @@ def assemble_members(meta: dict, arrays: dict, jpegs: list, depth_pngs: list) ->
     geom["agents_categories"] = cats
     members = {"meta.json": json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False).encode(),
                "geom.npz": encode_npz(geom)}
+    drivable = arrays.get("map")
+    if (drivable is not None) != has_map(meta):
+        raise ValueError("the map member disagrees with meta.available.map")
+    if drivable is not None:
+        members[MAP_MEMBER] = encode_npz(_map_arrays(drivable))
     for i in range(F):
         if jpegs[i] is not None:
             members[image_member(i)] = jpegs[i]
@@ -296,6 +311,18 @@ def assemble_members(meta: dict, arrays: dict, jpegs: list, depth_pngs: list) ->
         if depth_pngs[i] is not None:
             members[depth_member(i)] = depth_pngs[i]
     return members
+
+
+def _map_arrays(m: dict) -> dict:
+    """The packed map's arrays with their stored dtypes, checked for the layout (gwdata.drivable)."""
+    from .drivable import packed_problem
+
+    problem = packed_problem(m)
+    if problem:
+        raise ValueError(f"clip field map: {problem}")
+    return {"vertices": np.asarray(m["vertices"], np.float32).reshape(-1, 2),
+            "ring_start": np.asarray(m["ring_start"], np.int32), "ring_polygon": np.asarray(m["ring_polygon"], np.int32),
+            "layer": np.asarray(m["layer"], dtype=str), "id": np.asarray(m["id"], dtype=str)}
 
 
 def empty_agents() -> dict:
@@ -349,8 +376,8 @@ def normalize_fields(fields) -> tuple:
 
 
 def needs_geom(fields) -> bool:
-    """Whether decoding ``fields`` reads geom.npz (everything but meta, images and depth; points need K)."""
-    return any(f not in ("meta", "images", "depth") for f in fields)
+    """Whether decoding ``fields`` reads geom.npz (everything but meta, images, depth and map; points need K)."""
+    return any(f not in ("meta", "images", "depth", "map") for f in fields)
 
 
 def member_filter(fields, frames, meta_or_counts):
@@ -364,6 +391,8 @@ def member_filter(fields, frames, meta_or_counts):
     want = {"meta.json"}
     if needs_geom(fields):
         want.add("geom.npz")
+    if "map" in fields:
+        want.add(MAP_MEMBER)
     if "images" in fields:
         want.update(image_member(i) for i in frame_selection(frames.get("images"), meta_or_counts))
     depth_frames = set()
@@ -409,6 +438,9 @@ def decode_clip(members: dict, fields=None, frames=None, cache=None) -> dict:
     if "agents" in fields:
         out["agents"] = {"boxes": geom["agents_boxes"], "valid": geom["agents_valid"],
                          "track_ids": geom["agents_track_ids"], "categories": geom["agents_categories"]}
+    if "map" in fields:  # None: the clip carries no drivable area (meta.available.map false or absent)
+        data = members.get(MAP_MEMBER)
+        out["map"] = decode_npz(data) if data is not None else None
     if "images" in fields:
         sel = frame_selection(frames.get("images"), meta)
         imgs = np.zeros((len(sel), H, W, 3), np.uint8)

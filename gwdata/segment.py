@@ -13,6 +13,8 @@ Members of one segment sample (key = ``segment.json``'s ``key``)::
     f<j>.depth.png       segment frame j's depth (16-bit PNG, 1/256 m); absent when unavailable
     c<n>.meta.json       clip n's meta (the decoded clip's ``meta``)
     c<n>.geom.npz        clip n's small arrays (as in :func:`gwdata.clip.assemble_members`)
+    c<n>.map.npz         clip n's drivable area, only for clips that have one (its ``clips`` entry says
+                         ``"map": true``)
 
 A clip's member names as the clip decoder sees them (``meta.json``, ``geom.npz``, ``f<i>.jpg``,
 ``f<i>.depth.png`` with i counted inside the clip) map onto these: :meth:`Segment.clip_members`.
@@ -60,6 +62,8 @@ def clip_member_map(segment_meta: dict, n: int) -> dict:
     c = segment_meta["clips"][n]
     a, F = c["start"], segment_meta["n_obs"] + segment_meta["n_fut"]
     out = {"meta.json": clip_member(n, "meta.json"), "geom.npz": clip_member(n, "geom.npz")}
+    if c.get("map"):
+        out[clipfmt.MAP_MEMBER] = clip_member(n, clipfmt.MAP_MEMBER)
     for i in range(F):
         if segment_meta["image_available"][a + i]:
             out[clipfmt.image_member(i)] = clipfmt.image_member(a + i)
@@ -94,7 +98,7 @@ class SegmentBuilder:
         meta = json.loads(members["meta.json"])
         F = meta["n_obs"] + meta["n_fut"]
         frames = [(members.get(clipfmt.image_member(i)), members.get(clipfmt.depth_member(i))) for i in range(F)]
-        small = {"meta.json": members["meta.json"], "geom.npz": members["geom.npz"]}
+        small = {k: members[k] for k in ("meta.json", "geom.npz", clipfmt.MAP_MEMBER) if k in members}
         done = []
         s = self._open
         if s is not None and not s.accepts(meta, frames, small, self):
@@ -118,7 +122,7 @@ class _OpenSegment:
         self.key = clipfmt.sanitize_key(f"seg_{first_meta['key']}")
         self.ident = {k: first_meta[k] for k in self.IDENT}
         self.tokens, self.times, self.frames, self.pos = [], [], [], {}
-        self.clips = []  # (clip meta, start, geom bytes)
+        self.clips = []  # (clip meta, start, its small members)
         self.bytes = 0
 
     def _start_of(self, meta, frames):
@@ -157,20 +161,23 @@ class _OpenSegment:
             self.tokens.append(tok)
             self.times.append(int(meta["timestamps_us"][i]))
             self.frames.append(frames[i])
-        self.clips.append((meta, a, small["geom.npz"]))
+        self.clips.append((meta, a, small))
 
     def finish(self) -> Segment:
         clips_meta, stored = [], []
-        for n, (meta, a, geom) in enumerate(self.clips):
+        for n, (meta, a, small) in enumerate(self.clips):
             meta = dict(meta, schema_version=clipfmt.SCHEMA_VERSION, segment=self.key, segment_start=a)
             clips_meta.append(meta)
-            stored.append((n, _json(meta), geom))
+            stored.append((n, _json(meta), small))
         seg_meta = {
             "schema_version": clipfmt.SCHEMA_VERSION, "kind": "segment", "key": self.key, **self.ident,
             "frame_tokens": list(self.tokens), "timestamps_us": list(self.times),
             "image_available": [f[0] is not None for f in self.frames],
             "depth_available": [f[1] is not None for f in self.frames],
-            "clips": [{"key": m["key"], "start": a, "member": f"c{n}"} for n, (m, a, _) in enumerate(self.clips)],
+            # "map" only where a clip has one: segments without maps keep their bytes
+            "clips": [dict({"key": m["key"], "start": a, "member": f"c{n}"},
+                           **({"map": True} if clipfmt.MAP_MEMBER in small else {}))
+                      for n, (m, a, small) in enumerate(self.clips)],
         }
         members = {SEGMENT_MEMBER: _json(seg_meta)}
         for j, (jpg, png) in enumerate(self.frames):
@@ -178,9 +185,11 @@ class _OpenSegment:
                 members[clipfmt.image_member(j)] = jpg
             if png is not None:
                 members[clipfmt.depth_member(j)] = png
-        for n, meta_bytes, geom in stored:
+        for n, meta_bytes, small in stored:
             members[clip_member(n, "meta.json")] = meta_bytes
-            members[clip_member(n, "geom.npz")] = geom
+            members[clip_member(n, "geom.npz")] = small["geom.npz"]
+            if clipfmt.MAP_MEMBER in small:
+                members[clip_member(n, clipfmt.MAP_MEMBER)] = small[clipfmt.MAP_MEMBER]
         return Segment(self.key, seg_meta, members, clips_meta)
 
 

@@ -30,7 +30,8 @@ def _batch_tensor(arrays):
 def collate(clips):
     """List of clip dicts -> one dict of batched torch tensors.
 
-    Arrays are stacked along a new first axis (dtypes kept); ``meta`` becomes a list of dicts; ``agents``
+    Arrays are stacked along a new first axis (dtypes kept); ``meta`` becomes a list of dicts, and so does
+    ``map`` (each clip's packed drivable area as numpy arrays, or None); ``agents``
     becomes {"boxes": (B, 9, Nmax, 7), "valid": (B, 9, Nmax) with False padding, "track_ids"/"categories": lists of lists}.
     """
     import torch
@@ -39,8 +40,10 @@ def collate(clips):
     if not clips:
         raise ValueError("cannot collate an empty batch")
     out = {"meta": [c["meta"] for c in clips]}
+    if "map" in clips[0]:  # variable-size polygons: one packed dict (or None: no map) per clip
+        out["map"] = [c.get("map") for c in clips]
     for k in clipfmt.CLIP_KEYS:
-        if k in ("meta", "agents") or k not in clips[0]:
+        if k in ("meta", "agents", "map") or k not in clips[0]:
             continue
         arrays = [np.asarray(c[k]) for c in clips]
         shapes = {a.shape for a in arrays}
