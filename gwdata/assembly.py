@@ -170,8 +170,11 @@ class StreamAssembler:
     written with the frame flagged unavailable. Such a frame costs only the clips that use it.
     """
 
-    def __init__(self, source_cls, scene, camera: str, frames: list, opts: ClipOptions, header: dict):
+    def __init__(self, source_cls, scene, camera: str, frames: list, opts: ClipOptions, header: dict,
+                 drivable=None):
         self.src = source_cls
+        self.drivable = drivable  # gwdata.drivable.DrivableArea (world frame) or None
+        self.map_clips = 0
         self.scene = scene
         self.camera = camera
         self.frames = frames
@@ -512,6 +515,11 @@ class StreamAssembler:
         else:
             T_cur_ego = np.full((F, 4, 4), np.nan)
         agents = self._agents(c)
+        drivable = None
+        if self.drivable is not None and pose_ok[o.n_obs - 1]:  # in the trajectory's SE(2) frame
+            drivable = self.drivable.around(geometry.se2_from_poses(T_world_ego[o.n_obs - 1],
+                                                                    self.header.get("heading", "zyx")))
+            self.map_clips += 1
         status, status_valid = self._ego_status(c, trajectory)
         image_av = [p.jpeg is not None for p in prods]
         depth_av = [p.depth_png is not None for p in prods]
@@ -537,8 +545,10 @@ class StreamAssembler:
                           "trajectory": trajectory is not None, "ego_status": bool(np.isfinite(status[0])),
                           "agents": agents is not None},
         }
+        if drivable is not None:  # absent rather than false without a map: clips of other sources keep their bytes
+            meta["available"]["map"] = True
         arrays = {"intrinsics": K_out, "T_ego_cam": T_ego_cam, "rel_pose": rel, "pose_enc": pose_enc,
                   "T_cur_ego": T_cur_ego,
                   "trajectory": trajectory if trajectory is not None else np.full((8, 3), np.nan),
-                  "ego_status": status, "ego_status_valid": status_valid, "agents": agents}
+                  "ego_status": status, "ego_status_valid": status_valid, "agents": agents, "map": drivable}
         return clipfmt.assemble_members(meta, arrays, [p.jpeg for p in prods], [p.depth_png for p in prods])

@@ -68,6 +68,8 @@ class Summary:
     frames_failed: int = 0
     frame_warnings: int = 0
     frame_clips_lost: int = 0
+    map_clips: int = 0
+    map_notes: list = field(default_factory=list)  # scenes that asked for a map and have none: "scene: why"
     clip_skips: Counter = field(default_factory=Counter)
     skip_examples: dict = field(default_factory=dict)
     scene_skips: list = field(default_factory=list)
@@ -91,6 +93,11 @@ class Summary:
         if self.frame_warnings:
             out.append(f"frames flagged by quality checks: {self.frame_warnings} (items marked unavailable; "
                        "listed in failures.jsonl as warnings)")
+        if self.map_clips or self.map_notes:
+            out.append(f"clips with a drivable-area map: {self.map_clips}")
+        if self.map_notes:
+            out.append(f"scenes without a map: {len(self.map_notes)} (their clips carry none; e.g. "
+                       f"{self.map_notes[0]})")
         if self.future_unavailable:
             out.append(f"clips with some future frame unavailable (flagged in meta): {self.future_unavailable}")
         for reason, n in sorted(self.clip_skips.items()):
@@ -186,10 +193,10 @@ def convert_scene(job: dict) -> dict:
         stage = "assemble"
         header = dict(job["header"], split=scene.split or job["header"]["split"], time_source=scene.time_source)
         writer = _SceneWriter(work, job["prefix"], name, max_clips, max_bytes)
-        skips, examples, frames, fut_missing = Counter(), {}, 0, 0
+        skips, examples, frames, fut_missing, map_clips = Counter(), {}, 0, 0, 0
         requested, emitted, frame_records = set(), set(), []
         for camera in sorted(scene.streams):
-            asm = StreamAssembler(cls, scene.scene, camera, scene.streams[camera], opts, header)
+            asm = StreamAssembler(cls, scene.scene, camera, scene.streams[camera], opts, header, scene.drivable)
             segments = SegmentBuilder(MAX_SEGMENT_FRAMES, max_clips, max_bytes)
             for members in asm.clips(scene.want_tokens):
                 for seg in segments.add(members):
@@ -201,6 +208,7 @@ def convert_scene(job: dict) -> dict:
                 examples.setdefault(k, v)
             frames += asm.frames_processed
             fut_missing += asm.future_unavailable
+            map_clips += asm.map_clips
             requested |= asm.requested
             emitted |= asm.emitted
             frame_records += asm.frame_records
@@ -219,6 +227,8 @@ def convert_scene(job: dict) -> dict:
             writer = None
         if scene.want_tokens is not None:
             part_info["filter"] = {"requested": sorted(requested), "emitted": sorted(emitted)}
+        if scene.drivable is not None or scene.map_note:
+            part_info["map"] = {"clips": map_clips, "note": scene.map_note}
         return _finish_scene(work, name, job, task, part_info, skips=skips, examples=examples, frames=frames,
                              future_unavailable=fut_missing, notes=scene.notes, frame_records=frame_records)
     except SkipScene as e:
@@ -427,6 +437,10 @@ def convert(source_name: str, root, out, clip_options: ClipOptions, source_optio
             for reason, example in rec.get("skip_examples", {}).items():
                 summary.skip_examples.setdefault(reason, example)
             summary.future_unavailable += rec.get("future_unavailable", 0)
+            m = rec.get("map") or {}
+            summary.map_clips += m.get("clips", 0)
+            if m.get("note"):
+                summary.map_notes.append(f"{t.scene}: {m['note']}")
             for r in rec.get("frame_records", []):
                 if r["kind"] == "frame":
                     summary.frames_failed += 1

@@ -100,6 +100,9 @@ class SceneData:
     time_source: str = "timestamp"     # 'timestamp' | 'stem'
     notes: list = field(default_factory=list)
     want_tokens: Optional[set] = None  # only clips whose current frame token is in this set (scene filters)
+    drivable: Any = None               # gwdata.drivable.DrivableArea in the world frame: clips store it around
+                                       # their current pose; None = no map
+    map_note: Optional[str] = None     # why a scene that asked for a map has none (one line), else None
 
 
 class Source:

@@ -26,6 +26,12 @@ FrameRecord per selected camera:
 Frame gaps (OpenScene drops frames with missing sensors) are left to the assembly's timestamp rule. Missing
 blobs (navtrain ships only history + current frames) keep their would-be paths so the assembly flags them.
 
+Maps (``--maps MAPS_ROOT``, NAVSIM's ``NUPLAN_MAPS_ROOT``): each log's ``map_location`` names its nuPlan map;
+the drivable polygons near the log's route are read once per log (:mod:`gwdata.sources.nuplan_maps`) and every
+clip stores those NAVSIM's +-100 m query would return around its current pose. The ego poses are in the map's
+projected (UTM) frame. A log whose map is missing converts without one (the summary says so); a map file that
+does not match the nuPlan schema fails its logs with a one-line error naming the file.
+
 Scene filters (``--scene-filter``): a NAVSIM scene-filter YAML (``tokens``, ``log_names``) or a plain text list of
 tokens. ``log_names`` restricts the logs; ``tokens`` become SceneData.want_tokens (clips are emitted only when
 their current frame's token is listed). NAVSIM's other filter keys (num_history_frames, num_future_frames,
@@ -48,7 +54,7 @@ from .. import geometry
 from ..errors import BadInput, GwdataError
 from ..imaging import jpeg_shape
 from ..paths import inside
-from . import pcd, safe_pickle
+from . import nuplan_maps, pcd, safe_pickle
 from .base import (AgentBoxes, FrameRecord, LidarRef, SceneData, SceneTask, Source, SourceInfo, known_cameras,
                    split_camera_option, unknown_signals)
 
@@ -308,6 +314,24 @@ def _camera_calibration(cam: dict, name: str):
     return K, geometry.make_se3(R, t), d
 
 
+def _log_map(maps_root, frames: list, streams: dict, pkl):
+    """(DrivableArea near the log's route, None) or (None, why not) for one log (``--maps``)."""
+    locations = {str(f.get("map_location")) for f in frames if f.get("map_location") is not None}
+    if len(locations) != 1:
+        what = "no map_location" if not locations else f"several map_locations ({', '.join(sorted(locations))})"
+        return None, f"the log names {what}"
+    location = locations.pop()
+    maps = nuplan_maps.NuplanMaps(maps_root)
+    why = maps.missing(location)
+    if why:
+        return None, why
+    records = next(iter(streams.values()), [])
+    xy = np.array([r.T_world_ego[:2, 3] for r in records]).reshape(-1, 2)
+    if not len(xy):
+        return None, "the log has no ego poses"
+    return nuplan_maps.load_drivable(maps.gpkg(location), nuplan_maps.route_box(xy)), None
+
+
 # --------------------------------------------------------------------------------------------------------------
 # The source
 
@@ -325,6 +349,10 @@ class OpenSceneSource(Source):
         click.Option(["--scene-filter"], default=None, type=click.Path(exists=True, dir_okay=False),
                      help="NAVSIM scene-filter YAML (tokens, log_names) or a text file of scene tokens: emit "
                           "only clips whose current frame token is listed."),
+        click.Option(["--maps"], default=None, type=click.Path(exists=True, file_okay=False),
+                     help="nuPlan maps root (NAVSIM's NUPLAN_MAPS_ROOT: nuplan-maps-v1.0.json and "
+                          "<location>/<version>/map.gpkg): every clip stores the drivable area around its current "
+                          "pose, which score targets and evaluation use for DAC. Without it clips carry no map."),
     ]
 
     def __init__(self, root, options: dict):
@@ -336,6 +364,7 @@ class OpenSceneSource(Source):
         self.cameras = parse_cameras(options.get("cameras"))
         sf = options.get("scene_filter")
         self.scene_filter = load_scene_filter(sf) if sf else None
+        self.maps = nuplan_maps.NuplanMaps(options["maps"]) if options.get("maps") else None
 
     # ---------------------------------------------------------------- layout
 
@@ -374,8 +403,11 @@ class OpenSceneSource(Source):
         return None if self.scene_filter is None else self.scene_filter.tokens
 
     def content_options(self) -> dict:
-        return {"split": self.split, "cameras": list(self.cameras),
-                "scene_filter": None if self.scene_filter is None else self.scene_filter.digest}
+        out = {"split": self.split, "cameras": list(self.cameras),
+               "scene_filter": None if self.scene_filter is None else self.scene_filter.digest}
+        if self.maps is not None:  # only with --maps: conversions without keep their options hash
+            out["maps"] = self.maps.digest
+        return out
 
     def startup_notes(self) -> list:
         both = [d for d in LOG_DIRS if (self.root / d / self.split).is_dir()]
@@ -384,6 +416,10 @@ class OpenSceneSource(Source):
         if len(both) > 1:
             notes.append(f"openscene: both {' and '.join(both)} hold split {self.split}; "
                          f"reading {self.log_dir.parent.name}")
+        if self.maps is None:
+            notes.append("openscene: no --maps: clips carry no drivable area (score targets keep DAC := 1)")
+        else:
+            notes.append(f"openscene: maps {self.maps.root} ({', '.join(sorted(self.maps.versions))})")
         f = self.scene_filter
         if f is not None:
             notes.append(f"openscene: scene filter {f.path}: "
@@ -451,10 +487,14 @@ class OpenSceneSource(Source):
                 raise BadInput(f"{where} has no {e.args[0]!r} key", pkl) from None
             except (ValueError, TypeError, IndexError) as e:
                 raise BadInput(f"{where}: {e}", pkl) from None
+        drivable, map_note = None, None
+        if options.get("maps"):
+            drivable, map_note = _log_map(options["maps"], frames, streams, pkl)
         if len(notes) > 20:
             notes = notes[:20] + [f"... and {len(notes) - 20} more notes"]
         return SceneData(scene=task.scene, streams=streams, split=task.payload.get("split", ""),
-                         time_source="timestamp", notes=notes, want_tokens=want)
+                         time_source="timestamp", notes=notes, want_tokens=want, drivable=drivable,
+                         map_note=map_note)
 
     @staticmethod
     def _checked_hw(camera, image_path, K, checked: dict):
