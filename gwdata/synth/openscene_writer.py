@@ -12,6 +12,12 @@ The pickle is written the way OpenScene's writer builds it (values from the worl
 ego yaw taken as pyquaternion's ``yaw_pitch_roll[0]`` and not wrapped; velocities rotated into the ego frame;
 ``can_bus`` = [x y z, qw qx qy qz, a(3), v(3), angular rate(3), 0, 0]; lidar2ego = identity.
 
+With ``maps`` (the default) the world's drivable area is written beside the logs as a nuPlan maps root,
+``ROOT/maps`` (NAVSIM's ``NUPLAN_MAPS_ROOT``; :func:`write_nuplan_map`): ``nuplan-maps-v1.0.json`` naming the
+version of ``us-nv-las-vegas-strip``, and ``us-nv-las-vegas-strip/<version>/map.gpkg`` holding the layers
+``lane_groups_polygons``, ``intersections`` and ``carpark_areas`` in WGS 84 longitude/latitude (world x, y taken
+as UTM 11N metres, reprojected with pyproj) and the ``meta`` key/value table naming ``projectedCoordSystem``.
+
 Knobs for tests: frames dropped from a log (OpenScene's gaps), sensor blobs only for the first frames of a log
 (navtrain's partial download), frames whose driving command is ``unknown``, the mixed PCD layout
 (``SIZE 4 4 4 1 1 1`` / ``TYPE F F F U U U``), and logs without ``anns`` (test split).
@@ -21,6 +27,7 @@ Renders are cached per (camera, time) within one call, so logs that share world 
 from __future__ import annotations
 
 import hashlib
+import json
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +43,9 @@ T0_US = 1_620_857_998_000_000  # 2021-05-12 22:19:58 UTC: the Unix-us timestamp 
 CAMERA_NAMES = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 T_EGO_LIDAR_TOP = np.array([[1.0, 0, 0, 1.30], [0, 1.0, 0, 0.0], [0, 0, 1.0, 1.85], [0, 0, 0, 1.0]])
 MAP_LOCATION = "us-nv-las-vegas-strip"
+MAP_VERSION = "9.15.1915"  # the Las Vegas version in nuplan-devkit's docs/dataset_setup.md
+MAP_CRS = "epsg:32611"  # UTM 11N: the world's x, y are this system's metres
+MAPS_DIR = "maps"
 COMMAND_LOOKAHEAD_M = 20.0
 COMMAND_LATERAL_M = 2.0
 
@@ -203,10 +213,45 @@ def _anns(world: World, t: float, T_world_ego: np.ndarray, ego_yaw_pyq: float, l
 DEFAULT_LOG = "2021.05.12.22.00.38_veh-35_01008_01518"
 
 
+def write_nuplan_map(maps_root, world: World, location: str = MAP_LOCATION, version: str = MAP_VERSION,
+                     crs: str = MAP_CRS, layers=None) -> Path:
+    """Write ``world.drivable_polygons()`` as a nuPlan maps root (module docstring); returns the map.gpkg path.
+
+    Feature ids run 1, 2, ... in each layer's order. ``layers`` overrides the layers written ({name: [(N, 2)
+    world polygons]}; tests use it for a map without the nuPlan schema); ``crs`` None writes a ``meta`` table
+    without ``projectedCoordSystem``.
+    """
+    import pyogrio.raw
+    import pyproj
+    import shapely
+
+    maps_root = Path(maps_root)
+    gpkg = maps_root / location / version / "map.gpkg"
+    gpkg.parent.mkdir(parents=True, exist_ok=True)
+    if gpkg.exists():
+        gpkg.unlink()
+    (maps_root / "nuplan-maps-v1.0.json").write_text(json.dumps({location: {"version": version}}, indent=2))
+    to_lonlat = pyproj.Transformer.from_crs(crs or MAP_CRS, "EPSG:4326", always_xy=True)
+    layers = world.drivable_polygons() if layers is None else layers
+    for name, polys in layers.items():
+        geoms = [shapely.Polygon(np.stack(to_lonlat.transform(p[:, 0], p[:, 1]), axis=1)) for p in polys]
+        pyogrio.raw.write(gpkg, geometry=np.array(shapely.to_wkb(geoms), dtype=object),
+                          field_data=[np.arange(1, len(geoms) + 1, dtype=np.int64)], fields=["object_id"],
+                          layer=name, driver="GPKG", crs="EPSG:4326", geometry_type="Polygon",
+                          append=gpkg.exists())
+    keys = ["version", "projectedCoordSystem"] if crs else ["version"]
+    vals = [version, crs] if crs else [version]
+    pyogrio.raw.write(gpkg, geometry=None, field_data=[np.array(keys, dtype=object), np.array(vals, dtype=object)],
+                      fields=["key", "value"], layer="meta", driver="GPKG", geometry_type=None, append=gpkg.exists())
+    return gpkg
+
+
 def write_openscene(root, world: World, logs=None, split: str = "mini", naming: str = "navsim_logs",
                     scale: float = 0.2, render_cameras=CAMERA_NAMES, lidar_channels: int = 32,
-                    lidar_azimuth_steps: int = 512, mixed_pcd: bool = False, jpeg_quality: int = 95) -> dict:
-    """Write ``logs`` (LogSpec list; default: one log over the whole world) under ``root``.
+                    lidar_azimuth_steps: int = 512, mixed_pcd: bool = False, jpeg_quality: int = 95,
+                    maps: bool = True) -> dict:
+    """Write ``logs`` (LogSpec list; default: one log over the whole world) under ``root``, and with ``maps``
+    the world's nuPlan map under ``root/maps`` (:func:`write_nuplan_map`).
 
     Returns {log name: WrittenLog}.
 
@@ -224,6 +269,8 @@ def write_openscene(root, world: World, logs=None, split: str = "mini", naming: 
     out = {}
     for spec in logs:
         out[spec.name] = _write_log(root, world, spec, split, naming, cameras, tuple(render_cameras), rend)
+    if maps:
+        write_nuplan_map(root / MAPS_DIR, world)
     return out
 
 
@@ -318,5 +365,5 @@ def write_scene_filter(path, tokens=None, log_names=None) -> str:
     return str(path)
 
 
-__all__ = ["DEFAULT_LOG", "LogSpec", "WrittenLog", "write_openscene", "write_scene_filter", "pcd_bytes", "T0_US",
-           "CAMERA_NAMES", "T_EGO_LIDAR_TOP"]
+__all__ = ["DEFAULT_LOG", "LogSpec", "WrittenLog", "write_openscene", "write_nuplan_map", "write_scene_filter",
+           "pcd_bytes", "T0_US", "CAMERA_NAMES", "T_EGO_LIDAR_TOP", "MAPS_DIR", "MAP_LOCATION"]

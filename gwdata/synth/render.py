@@ -136,7 +136,10 @@ def ground_albedo(scene: Scene, x, y) -> np.ndarray:
     n3 = tx.noise(x, y, 0.13, 0, offset=(137.0, 291.0))
     s, d, valid = scene.road.sample(x, y)
     road = valid & (d >= ROAD_RIGHT - 0.075) & (d <= ROAD_LEFT + 0.075)
-    side = valid & ~road & (d >= SIDEWALK_RIGHT) & (d <= SIDEWALK_LEFT)
+    lot = np.zeros(x.shape, bool)  # car parks: asphalt without paint
+    for s0, s1, d0, d1 in getattr(scene.road, "carparks", ()):
+        lot |= valid & (s >= s0) & (s <= s1) & (d >= d0) & (d <= d1)
+    side = valid & ~road & ~lot & (d >= SIDEWALK_RIGHT) & (d <= SIDEWALK_LEFT)
     out = np.empty(x.shape + (3,))
     # grass / dirt everywhere first
     g = np.clip(1 + 0.25 * n1 + 0.2 * n2, 0.2, 2.0)
@@ -145,6 +148,7 @@ def ground_albedo(scene: Scene, x, y) -> np.ndarray:
     # asphalt
     a = np.clip(0.20 * (1 + 0.22 * n1 + 0.12 * n2 + 0.10 * n3), 0.02, 0.6)
     out[road] = a[road, None] * np.array([0.97, 1.0, 1.04])
+    out[lot] = a[lot, None] * np.array([0.97, 1.0, 1.04])
     # sidewalk with 1.5 m slabs and a lighter kerb stone next to the road
     c = np.clip(0.42 * (1 + 0.10 * n1 + 0.08 * n2), 0.05, 0.9)
     seam = (np.mod(s, 1.5) < 0.03) | (np.mod(d, 1.5) < 0.03)

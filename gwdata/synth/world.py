@@ -246,6 +246,11 @@ class _Route:
         self.kdtree = cKDTree(self.poly_xy)
         s_stop = float(self.S(self.t_stop[0]))
         self.crosswalks = [(s_stop + 6.0, s_stop + 10.0)]
+        # the drivable map (World.drivable_polygons): a junction just past the crosswalk where the ego stops, and
+        # a car park on the right of the road, 12 s into the drive (path coordinates s0, s1, d0, d1)
+        self.junctions = [(s_stop + 12.0, s_stop + 32.0, render.ROAD_RIGHT, render.ROAD_LEFT)]
+        s_park = float(self.S(min(12.0, 0.3 * D)))
+        self.carparks = [(s_park, s_park + 30.0, render.ROAD_RIGHT - CARPARK_DEPTH, render.ROAD_RIGHT)]
         self._field = None
 
     def _tracks(self):
@@ -365,6 +370,7 @@ class RoadField:
         grid[..., 0] -= self.s_offset
         self.grid = grid.astype(np.float32)
         self.crosswalks = route.crosswalks
+        self.carparks = route.carparks
 
     def sample(self, x, y):
         # plain numpy bilinear: cv2.remap quantises weights to 1/32 cell (3 cm here), too coarse for paint edges
@@ -381,6 +387,10 @@ class RoadField:
              + (g[r0 + 1, c0] * (1 - fc) + g[r0 + 1, c0 + 1] * fc) * fr)
         return v[:, 0] + self.s_offset, v[:, 1], inside & (v[:, 2] > 0.999)
 
+
+CARPARK_DEPTH = 14.0  # m beside the road: within RoadField.REACH, so the renderer paints it as asphalt
+ROADBLOCK_LENGTH = 50.0  # m of road per roadblock polygon of the map
+MAP_VERTEX_SPACING = 0.5  # m between polygon vertices along the road (chord error < 2 mm at kappa 0.03)
 
 UTM_START_XY = (4_000_412.0, 1_187.0)  # nuPlan-like map coordinates: float32 steps are 0.25-0.5 m here
 
@@ -460,6 +470,9 @@ def _build_statics(route: _Route, rng) -> list:
         center = np.array([*(xy + d_c * n), size[2] / 2])
         fp = _footprint(center, size, th)
         if route.nearest_distance(fp).min() < min_clear:
+            return False
+        half = math.hypot(size[0], size[1]) / 2  # nothing stands on the car park
+        if any(s0 - half < s_c < s1 + half and d0 - half < d_c < d1 + half for s0, s1, d0, d1 in route.carparks):
             return False
         if any(_rects_overlap(fp, q) for q in prints if np.linalg.norm(q[4:6].mean(0) - fp[4:6].mean(0)) < 60):
             return False
@@ -677,6 +690,36 @@ class World:
         """Instantaneous spinning-LiDAR sweep: float32 (N, 5) x, y, z (LiDAR frame), intensity 0-255, ring."""
         T = self.T_world_ego(t) @ np.asarray(T_ego_lidar, dtype=np.float64)
         return render.lidar_sweep(self.scene(float(t)), T, channels, azimuth_steps, elevation_deg, max_range)
+
+    def drivable_polygons(self) -> dict:
+        """The world's drivable area as nuPlan map layers: {layer: [(N, 2) float64 world x, y vertices]}.
+
+        ``lane_groups_polygons`` (roadblocks): the road, d in [ROAD_RIGHT, ROAD_LEFT] of the ego's path, cut into
+        pieces of about :data:`ROADBLOCK_LENGTH` m; ``intersections``: the junction's stretch of road between
+        them; ``carpark_areas``: the car park beside the road. Each polygon follows the road's curve with
+        vertices every :data:`MAP_VERTEX_SPACING` m exactly on its edges (d constant), counter-clockwise, not
+        closed. The ego and every vehicle drive inside their union (pedestrians walk on the sidewalk).
+        """
+        r = self._route
+        lo, hi = r.s_range[0] + 1.0, r.s_range[1] - 1.0  # RoadField's valid range
+        cuts = sorted({lo, hi} | {v for j in r.junctions for v in j[:2]})
+        blocks = []
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            if any(j[0] <= a and b <= j[1] for j in r.junctions):
+                continue
+            n = max(1, int(round((b - a) / ROADBLOCK_LENGTH)))
+            edges = np.linspace(a, b, n + 1)
+            blocks += [(e0, e1, render.ROAD_RIGHT, render.ROAD_LEFT) for e0, e1 in zip(edges[:-1], edges[1:])]
+        return {"lane_groups_polygons": [self._strip(*b) for b in blocks],
+                "intersections": [self._strip(*j) for j in r.junctions],
+                "carpark_areas": [self._strip(*c) for c in r.carparks]}
+
+    def _strip(self, s0, s1, d0, d1) -> np.ndarray:
+        """Polygon (N, 2) of path coordinates [s0, s1] x [d0, d1]: the d0 edge forwards, the d1 edge back."""
+        s = np.linspace(s0, s1, max(2, int(math.ceil((s1 - s0) / MAP_VERTEX_SPACING)) + 1))
+        xy, th, _ = self._route.frame_at(s)
+        n = np.stack([-np.sin(th), np.cos(th)], axis=1)
+        return np.concatenate([xy + d0 * n, (xy + d1 * n)[::-1]])
 
     def road_coordinates(self, xy):
         """Path coordinates (s arc length, d lateral offset left +) of world points (N, 2), by projection."""
