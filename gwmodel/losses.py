@@ -313,6 +313,11 @@ def compute_losses(out: dict, batch: dict, cfg: GeoWorldADConfig, stage: str,
                 errors["traj_l1"] = float("nan")
         if "score" in active and score_targets is not None:
             terms["score"] = score_loss(out["scores"], torch.as_tensor(score_targets, device=device), keep)
+            # share of the scored clips whose DAC target came from their drivable-area map (else DAC := 1)
+            from .score_targets import map_flags
+
+            flags = torch.as_tensor(map_flags(batch), dtype=torch.bool, device=device)
+            errors["score_map_share"] = float(flags[keep].float().mean()) if bool(keep.any()) else float("nan")
 
     weights = {"camera": lc.camera_weight, "depth": lc.depth_weight, "points": lc.points_weight,
                "wm": lc.wm_weight, "traj": lc.traj_weight, "score": lc.score_weight}

@@ -1,4 +1,4 @@
-"""Map-free approximation of NAVSIM's PDM score per trajectory proposal, from what one clip holds.
+"""Approximation of NAVSIM's PDM score per trajectory proposal, from what one clip holds.
 
 NAVSIM (v1 PDMS, navsim ``pdm_scorer.py``) scores a proposal by simulating it at 10 Hz with an LQR tracker and a
 kinematic bicycle model on the nuPlan map, then combines
@@ -6,8 +6,9 @@ kinematic bicycle model on the nuPlan map, then combines
     PDMS = NC * DAC * (5 EP + 5 TTC + 2 C) / 12
 
 with NC no at-fault collision, DAC drivable-area compliance, EP ego progress, TTC time-to-collision within
-bound and C comfort. A clip carries no map and no simulator, so this module scores the proposal's own poses
-against the clip's agent boxes (docs/training.md, "Score targets", lists every difference from NAVSIM):
+bound and C comfort. A clip carries no simulator, no route and, unless converted with maps, no map, so this
+module scores the proposal's own poses against the clip's agent boxes and, where it has one, its drivable area
+(docs/training.md, "Score targets", lists every difference from NAVSIM):
 
 - **states**: the current ego pose (origin) plus the T = 8 proposal poses at 0.5 s, i.e. the 9 times at which
   ``agents["boxes"]`` are given; velocities and accelerations come from a C2 not-a-knot cubic spline through
@@ -26,7 +27,13 @@ against the clip's agent boxes (docs/training.md, "Score targets", lists every d
   when that maximum exceeds 5 m, else 1 (0 where m = NC * DAC = 0).
 - **C**: NAVSIM's six comfort bounds (pdm_comfort_metrics.py) on the spline's longitudinal and lateral
   acceleration, acceleration-magnitude jerk, longitudinal jerk, yaw rate and yaw acceleration, all strict.
-- **DAC** := 1.
+- **DAC**: where the clip holds its drivable area (``batch["map"]``, the polygons NAVSIM's +-100 m query
+  returns: roadblocks, intersections, car parks), the poses interpolated to 10 Hz (linearly in x, y and the
+  unwrapped heading; that nuPlan's ``InterpolatedTrajectory`` interpolates states linearly is unverified here,
+  and NAVSIM then tracks the result with its LQR/bicycle simulator, which is not modelled) and every corner of
+  the footprint at each of them must lie strictly inside some drivable polygon (``_calculate_ego_area``: a
+  corner in no polygon is off road; ``_calculate_drivable_area_compliance``: off road at any time -> 0).
+  Without a map DAC := 1; :func:`map_flags` says which clips of a batch used one.
 
 Frames: everything is in the clip's current ego frame (FLU, x forward, y left), headings in radians, CCW.
 Vectorised over (B, R) in float64 numpy; the torch entry point converts at its boundary.
@@ -38,6 +45,8 @@ import functools
 import math
 
 import numpy as np
+
+from gwdata import drivable
 
 STEP_S = 0.5  # clip trajectories and agent boxes: 0.5 s apart (docs/clip-format.md)
 DENSE_STEP_S = 0.1  # NAVSIM simulates and scores at 10 Hz
@@ -341,6 +350,39 @@ def time_to_collision(poses, speeds, boxes, valid, origin_to_centre, hit=None) -
 
 
 # --------------------------------------------------------------------------------------------------------------
+# Drivable area
+
+
+def dense_poses(poses, samples_per_step: int = int(round(STEP_S / DENSE_STEP_S))) -> np.ndarray:
+    """Poses (..., n+1, 3) at STEP_S -> (..., n*k+1, 3) at STEP_S / k: linear in x, y and the unwrapped heading."""
+    p = np.asarray(poses, np.float64).copy()
+    p[..., 2] = np.unwrap(p[..., 2], axis=-1)
+    n = p.shape[-2] - 1
+    u = np.arange(n * samples_per_step + 1) / samples_per_step
+    i = np.minimum(np.floor(u).astype(int), n - 1)
+    w = (u - i)[:, None]
+    return p[..., i, :] * (1 - w) + p[..., i + 1, :] * w
+
+
+def drivable_area_compliance(poses, polygons, origin_to_centre: float) -> np.ndarray:
+    """DAC (R,) in {0, 1} of one clip's proposals ``poses`` (R, T+1, 3) (current pose first) against its drivable
+    ``polygons`` (shapely, current ego frame): 1 when every footprint corner at every 10 Hz pose lies inside."""
+    dense = dense_poses(poses)
+    inside = drivable.footprints_inside(polygons, dense, front=origin_to_centre + EGO_LENGTH / 2,
+                                        rear=EGO_LENGTH / 2 - origin_to_centre, half_width=EGO_WIDTH / 2)
+    return inside.all(axis=-1).astype(np.float64)
+
+
+def map_flags(batch: dict) -> np.ndarray:
+    """(B,) bool: which clips of a collated batch hold a drivable area (their DAC comes from the map)."""
+    maps = batch.get("map")
+    B = len(batch.get("meta") or []) or (len(maps) if maps is not None else 0)
+    if maps is None:
+        return np.zeros(B, bool)
+    return np.array([m is not None for m in maps], bool)
+
+
+# --------------------------------------------------------------------------------------------------------------
 # Progress
 
 
@@ -389,7 +431,10 @@ def clip_inputs(batch: dict) -> dict:
     for b in range(B):
         name = meta[b].get("ego_origin", "rear_axle") if b < len(meta) else "rear_axle"
         origin.append(ORIGIN_TO_CENTRE.get(name, REAR_AXLE_TO_CENTRE))
-    return {"trajectory": traj, "boxes": boxes, "valid": valid, "origin_to_centre": np.asarray(origin, np.float64)}
+    maps = batch.get("map") or [None] * B
+    polygons = [drivable.polygons_of({k: _np(v) for k, v in m.items()}) if m is not None else None for m in maps]
+    return {"trajectory": traj, "boxes": boxes, "valid": valid, "origin_to_centre": np.asarray(origin, np.float64),
+            "polygons": polygons}
 
 
 def with_current_pose(trajectories) -> np.ndarray:
@@ -402,8 +447,9 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
     """Numpy core of :func:`score_targets`: proposals (B, R, T, 3) float64 and :func:`clip_inputs`' dict.
 
     Returns (B, R) float64 arrays ``score``, ``nc``, ``dac``, ``ep``, ``ttc``, ``comfort``, plus ``collision``
-    (bool, the ego box overlaps any agent box at any of the T+1 times, fault or not) and ``progress`` (metres
-    along the expert path). Where the expert trajectory is unknown, ``ep`` and ``score`` are NaN.
+    (bool, the ego box overlaps any agent box at any of the T+1 times, fault or not), ``progress`` (metres
+    along the expert path) and ``dac_from_map`` (B,) bool (DAC from the clip's map; elsewhere DAC := 1). Where
+    the expert trajectory is unknown, ``ep`` and ``score`` are NaN.
     """
     prop = np.asarray(proposals, np.float64)
     B, R, T, _ = prop.shape
@@ -423,6 +469,10 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
     ttc = time_to_collision(poses, speeds, boxes, valid, o2c, hit)
     comf = comfort(kin)
     dac = np.ones((B, R))
+    polygons = inputs.get("polygons") or [None] * B
+    from_map = np.array([p is not None for p in polygons], bool)
+    for b in np.flatnonzero(from_map):
+        dac[b] = drivable_area_compliance(poses[b], polygons[b], float(o2c[b]))
     expert = np.concatenate([np.zeros((B, 1, 2)), inputs["trajectory"][:, :, :2]], axis=1)  # (B, T+1, 2)
     p = np.maximum(progress_along(expert, prop[:, :, -1, :2]), 0.0)
     p_exp = np.linalg.norm(np.diff(expert, axis=1), axis=-1).sum(-1)[:, None]  # its own end's arc length
@@ -436,22 +486,24 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
     score = m * (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["comfort"] * comf) / wsum
     collision = hit.any(axis=(-1, -2))
     return {"score": score, "nc": nc, "dac": dac, "ep": ep, "ttc": ttc, "comfort": comf,
-            "collision": collision, "progress": p}
+            "collision": collision, "progress": p, "dac_from_map": from_map}
 
 
 def score_targets(proposals, batch: dict) -> dict:
-    """Map-free PDM-score approximation per proposal: the scoring head's BCE targets.
+    """PDM-score approximation per proposal: the scoring head's BCE targets.
 
     Args:
         proposals: (B, R, T, 3) (x, y, heading) in the current ego frame at 0.5 s steps (T = 8), torch or
             numpy; gradients are not kept (targets).
         batch: a collated batch (``gwdata.mix.collate``): ``trajectory`` (B, 8, 3) the expert, ``agents``
-            {``boxes`` (B, 9, N, 7), ``valid`` (B, 9, N)} and ``meta[b]["ego_origin"]``.
+            {``boxes`` (B, 9, N, 7), ``valid`` (B, 9, N)}, ``meta[b]["ego_origin"]`` and, optionally, ``map``
+            (B packed drivable areas or None).
     Returns:
         dict of (B, R) ``score`` = NC * DAC * (5 EP + 5 TTC + 2 C) / 12 and the sub-scores ``nc``, ``dac``,
         ``ep``, ``ttc``, ``comfort``, in [0, 1]; torch float32 on the proposals' device when the proposals
         are a tensor, else float64 numpy. ``score`` and ``ep`` are NaN for clips without an expert trajectory
-        (mask them out of the loss).
+        (mask them out of the loss). Which clips' DAC came from their map is :func:`map_flags` of the batch
+        (the others keep DAC := 1).
     """
     out = pdm_subscores(_np(proposals).astype(np.float64), clip_inputs(batch))
     out = {k: out[k] for k in ("score",) + SUBSCORES}
