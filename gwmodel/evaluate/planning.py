@@ -1,4 +1,4 @@
-"""Planning metrics: L2 at 1/2/3/4 s, collision rates against the clip's agent boxes, map-free PDM sub-scores.
+"""Planning metrics: L2 at 1/2/3/4 s, collision rates against the clip's agent boxes, PDM sub-scores.
 
 A plan is (B, 8, 3) (x, y, heading) in the current ego frame at 0.5 s steps (NAVSIM's convention); the model's
 plan is its highest-scored proposal. Per clip with an expert trajectory:
@@ -7,8 +7,9 @@ plan is its highest-scored proposal. Per clip with an expert trajectory:
   reports it; ST-P3 instead averages the errors up to h), and ``l2_avg`` their mean over the four horizons;
 - ``collision_<h>s``: 1 when the ego footprint (nuPlan's Pacifica box, placed from ``meta.ego_origin``) at any
   plan waypoint up to h overlaps a valid agent box of the same time, whoever is at fault;
-- ``nc``, ``dac``, ``ep``, ``ttc``, ``comfort``, ``pdms``: :mod:`gwmodel.score_targets`' map-free approximation
-  of NAVSIM's PDM score (DAC := 1; docs/training.md says where it differs from NAVSIM).
+- ``nc``, ``dac``, ``ep``, ``ttc``, ``comfort``, ``pdms``: :mod:`gwmodel.score_targets`' approximation of
+  NAVSIM's PDM score (DAC from the clip's drivable-area map where it has one, else := 1; docs/training.md says
+  where it differs from NAVSIM).
 
 Clip values are averaged over clips.
 """

@@ -51,9 +51,10 @@ def _order(methods):
     return sorted(methods, key=lambda m: (m != "model", m))
 
 
-def source_tables(name: str, res: dict, clips: int) -> list:
-    """Markdown lines for one source (or all sources together)."""
-    out = [f"## {name} ({clips} clips)", ""]
+def source_tables(name: str, res: dict, clips: int, map_clips=None) -> list:
+    """Markdown lines for one source (or all sources together); ``map_clips``: how many carry a map."""
+    out = [f"## {name} ({clips} clips" + ("" if map_clips is None else f", {map_clips} with a drivable-area map")
+           + ")", ""]
     vd = res.get("video_depth", {})
     if vd:
         out += ["Video depth (frames the model saw; per-clip alignment; Abs Rel lower is better, δ < 1.25 in %):",
@@ -90,8 +91,12 @@ def source_tables(name: str, res: dict, clips: int) -> list:
         out += _table(head, rows)
     pl = res.get("planning", {})
     if pl:
+        dac = ("DAC := 1 (no clip has a map)" if not map_clips else
+               "DAC from the drivable-area map" + ("" if map_clips == clips else
+                                                   f" on the {map_clips} clips that have one, := 1 elsewhere"))
         out += ["Planning (clips with an expert trajectory; L2 in m at the horizon's waypoint; collision rate in % "
-                "of clips with any ego-box overlap up to the horizon; map-free PDM approximation, DAC := 1):", ""]
+                f"of clips with any ego-box overlap up to the horizon; PDM approximation, {dac}; the expert log's "
+                "DAC is a check of the map against the drive):", ""]
         hs = [f"{h:g}s" for h in HORIZONS_S]
         head = ["method"] + [f"L2 {h}" for h in hs] + ["L2 avg"] + [f"col {h}" for h in hs] + \
             [k.upper() if k != "comfort" else "C" for k in PDM_KEYS] + ["clips"]
@@ -112,17 +117,22 @@ def markdown(doc: dict) -> str:
              f"- checkpoint: `{doc.get('checkpoint')}` (step {doc.get('step')}, stage {doc.get('stage')} forward)",
              f"- data: `{doc.get('data')}`; clips per source: "
              + ", ".join(f"{k} {v}" for k, v in doc.get("clips", {}).items()),
+             "- clips with a drivable-area map (DAC from the map) per source: "
+             + ", ".join(f"{k} {v}" for k, v in doc.get("map_clips", {}).items()),
              "- The scene-blind row median is a reference, not a method: per pixel row, the median ground-truth "
-             "depth over the evaluated clips of the source. The PDM columns approximate NAVSIM's PDM score without "
-             "a map (docs/training.md, \"Score targets\"); protocols: docs/evaluation.md.", ""]
+             "depth over the evaluated clips of the source. The PDM columns approximate NAVSIM's PDM score, with "
+             "DAC from the clip's map where it has one (docs/training.md, \"Score targets\"); protocols: "
+             "docs/evaluation.md.", ""]
     for note in doc.get("notes", []):
         lines.append(f"- {note}")
     if doc.get("notes"):
         lines.append("")
+    maps = doc.get("map_clips") or {}
     for name, res in doc.get("sources", {}).items():
-        lines += source_tables(name, res, doc.get("clips", {}).get(name, 0))
+        lines += source_tables(name, res, doc.get("clips", {}).get(name, 0), maps.get(name))
     if len(doc.get("sources", {})) > 1:
-        lines += source_tables("all sources", doc.get("all", {}), sum(doc.get("clips", {}).values()))
+        lines += source_tables("all sources", doc.get("all", {}), sum(doc.get("clips", {}).values()),
+                               sum(maps.values()) if maps else None)
     return "\n".join(lines)
 
 

@@ -175,13 +175,14 @@ def evaluate(model, cfg, stage: str, sources: list, device="cpu", batch_size: in
                 bar.update(1)
     ref = rows.maps()
     pools = Pools()
-    counts = {}
+    counts, map_counts = {}, {}
     for src in sources:
         ds = open_dataset(src.path)
         counts[src.name] = len(src.indices)
         for b0 in range(0, len(src.indices), batch_size):
             clips = [ds[i] for i in src.indices[b0:b0 + batch_size]]
             batch = collate(clips)
+            map_counts[src.name] = map_counts.get(src.name, 0) + int(st.map_flags(batch).sum())
             out = None
             if model is not None:
                 with torch.no_grad():
@@ -191,7 +192,8 @@ def evaluate(model, cfg, stage: str, sources: list, device="cpu", batch_size: in
                 bar.update(len(clips))
     if bar:
         bar.close()
-    result = {"clips": counts, "sources": {s.name: pools.result(s.name) for s in sources}, ALL: pools.result(ALL)}
+    result = {"clips": counts, "map_clips": {s.name: map_counts.get(s.name, 0) for s in sources},
+              "sources": {s.name: pools.result(s.name) for s in sources}, ALL: pools.result(ALL)}
     return result
 
 
