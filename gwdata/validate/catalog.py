@@ -51,6 +51,10 @@ CATALOG = {
                                 "share of the tolerance", 1.0, "max"),
     "geometry.chain_heading": ("geometry", "heading against the direction of travel (after the lever-arm fit)",
                                "residual rad", "heading_residual_rad", "max"),
+    "geometry.drivable_area": ("geometry", "the ego footprint at the current frame and along the expert trajectory "
+                                           "lies inside the clip's stored drivable area (clips with a map; "
+                                           "below a share of 1 a warning)", "share of footprints inside",
+                               "drivable_share_min", "min"),
     "geometry.alignment": ("geometry", "depth edges coincide with image edges; estimated shift and zoom per "
                                        "scene and camera (95 % CI)", "edge score at best", "align_min_contrast",
                            "min"),

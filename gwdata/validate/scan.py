@@ -24,7 +24,7 @@ from .. import clip as clipfmt
 from ..dataset import open_dataset
 from ..errors import GwdataError
 from ..shards import RangeReader
-from . import alignment, chain, integrity, schema, values, warp
+from . import alignment, chain, drivable_area, integrity, schema, values, warp
 from .batch import layout_of
 from .catalog import new_checks
 from .findings import FAIL, PASS, Histogram, status_of
@@ -32,7 +32,7 @@ from .sparse import SparseDepth
 from .thresholds import thresholds_for
 
 SMALL_FIELDS = ("meta", "intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory",
-                "ego_status", "ego_status_valid", "agents")
+                "ego_status", "ego_status_valid", "agents", "map")
 DEPTH_BINS = np.concatenate([[0.0], np.geomspace(0.1, 300.0, 61)])
 WARP_BINS = np.concatenate([[0.0], np.geomspace(1e-4, 2.0, 57)])
 
@@ -242,6 +242,7 @@ class ChunkScanner:
                     acc = r.align[stream_key] = alignment.AlignmentAccumulator.empty(th)
                 acc.add(meta["frame_tokens"][k], scores, tscores, n, motion is not None)
         self._queue(clip)
+        drivable_area.check_clip(clip, th, checks)
         self._warp_clip(clip, frames, key)
         for f in frames:  # the returns' lookup tables are needed in the clip that checks a frame only
             if f.sparse is not None:

@@ -69,6 +69,15 @@ class Thresholds:
     lever_arm_max_m: float = 4.0             # fitted ego-origin offset ahead of the rear axle must be plausible
     slope_max: float = 0.2                   # |dz| / |dxy| of a chord in the ego frame (20 % grade)
 
+    # ---- drivable area (clips with a map): the ego footprint against the stored polygons
+    drivable_share_min: float = 0.5          # per clip: share of its footprints (current + trajectory) inside;
+                                             # below 1 a warning (drivers cut corners, park), below this a failure
+                                             # (the synthetic world: 1.0; the map rotated 90 deg about the ego or
+                                             # shifted 10 m sideways: 0-0.3 where the ego moves)
+    drivable_front_m: float = 4.049          # the footprint about a rear-axle origin: nuPlan's Pacifica, the
+    drivable_rear_m: float = 1.127           # vehicle of the only maps there are (gwmodel.score_targets scores
+    drivable_half_width_m: float = 1.1485    # the same box)
+
     # ---- image-depth alignment (per scene and camera, accumulated over frames)
     align_depth_step: float = 0.1            # a depth edge: the neighbour is this much (relative) farther
     align_min_edge_points: int = 300         # fewer depth-edge points in a scene/camera: no verdict (warning)
