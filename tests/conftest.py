@@ -81,7 +81,10 @@ def build_tiny_mix(base, world) -> TinyMix:
     datasets = {}
     for source, root in raw.items():
         out = base / "converted" / source
-        summary = convert(source, root, out, ClipOptions(size=TINY_SIZE), {"split": None, "cameras": None},
+        opts = {"split": None, "cameras": None}
+        if source == "openscene":  # with its nuPlan map: DAC in score targets and evaluation comes from it
+            opts["maps"] = str(root / "maps")
+        summary = convert(source, root, out, ClipOptions(size=TINY_SIZE), opts,
                           workers=1, progress=False, echo=lambda *a, **k: None)
         assert summary.manifest is not None and not summary.errors, (source, summary.lines())
         datasets[source] = out
