@@ -60,7 +60,7 @@ def test_map_gpkg_is_a_nuplan_geopackage(raw, world):
     polys = world.drivable_polygons()
     from gwdata.synth import render
     for name, edges in (("lane_groups_polygons", (render.ROAD_RIGHT, render.ROAD_LEFT)),
-                        ("carpark_areas", (render.ROAD_RIGHT - 14.0, render.ROAD_RIGHT))):
+                        ("carpark_areas", (render.SIDEWALK_RIGHT, render.ROAD_RIGHT))):
         _, d = world.road_coordinates(np.concatenate(polys[name]))
         assert np.min(np.abs(d[:, None] - np.array(edges)[None]), axis=1).max() < 1e-6
     t = np.arange(0.0, world.duration_s, 0.1)

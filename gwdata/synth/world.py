@@ -388,7 +388,9 @@ class RoadField:
         return v[:, 0] + self.s_offset, v[:, 1], inside & (v[:, 2] > 0.999)
 
 
-CARPARK_DEPTH = 14.0  # m beside the road: within RoadField.REACH, so the renderer paints it as asphalt
+# the car park takes the sidewalk's width beside the road (a parking strip): buildings keep off it as off the
+# sidewalk, so views of the world change only by its paint and the sidewalk props it replaces
+CARPARK_DEPTH = render.ROAD_RIGHT - render.SIDEWALK_RIGHT
 ROADBLOCK_LENGTH = 50.0  # m of road per roadblock polygon of the map
 MAP_VERTEX_SPACING = 0.5  # m between polygon vertices along the road (chord error < 2 mm at kappa 0.03)
 
@@ -471,9 +473,10 @@ def _build_statics(route: _Route, rng) -> list:
         fp = _footprint(center, size, th)
         if route.nearest_distance(fp).min() < min_clear:
             return False
-        half = math.hypot(size[0], size[1]) / 2  # nothing stands on the car park
-        if any(s0 - half < s_c < s1 + half and d0 - half < d_c < d1 + half for s0, s1, d0, d1 in route.carparks):
-            return False
+        if route.carparks:  # nothing stands on the car park (only sidewalk props can: buildings keep off it)
+            fs, fd = route.coordinates(fp)
+            if any(np.any((fs > s0) & (fs < s1) & (fd > d0) & (fd < d1)) for s0, s1, d0, d1 in route.carparks):
+                return False
         if any(_rects_overlap(fp, q) for q in prints if np.linalg.norm(q[4:6].mean(0) - fp[4:6].mean(0)) < 60):
             return False
         prints.append(fp)
