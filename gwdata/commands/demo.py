@@ -74,9 +74,11 @@ def plan_steps(out: Path, profile: Profile, workers: int) -> list:
                                          "--scale", profile.synth_scale],
                           f"write the synthetic world in {s}'s native layout"))
     for s in SOURCES:
+        # OpenScene with the synthetic nuPlan map written beside its logs: DAC in score targets and evaluation
+        maps = ["--maps", raw / s / "maps"] if s == "openscene" else []
         steps.append(Step(f"convert-{s}", ["convert", s, "--root", raw / s, "--out", data / s, "--size", profile.size,
-                                           "--workers", workers, "--no-progress"],
-                          f"convert {s} with the real converter"))
+                                           *maps, "--workers", workers, "--no-progress"],
+                          f"convert {s} with the real converter" + (" and its drivable-area map" if maps else "")))
     steps.append(Step("mix", ["mix", "--ratio", "10:10:1:1", *(data / s for s in SOURCES), "--out", mix],
                       "mix the four datasets 10:10:1:1"))
     steps.append(Step("validate", ["validate", mix, "--report", out / "validate", "--workers", workers],
