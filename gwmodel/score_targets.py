@@ -17,8 +17,9 @@ module scores the proposal's own poses against the clip's agent boxes and, where
   centre is 1.461 m ahead of a rear-axle origin and at a box-centre origin.
 - **NC**: an oriented-box overlap with an agent counts as at fault unless the ego is stopped, or the agent is
   behind the ego (rear-ended), or the contact is lateral (not on the front bumper) with a moving agent; an
-  agent once hit without fault is ignored afterwards (NAVSIM's rules with no map: the ego is never "in multiple
-  lanes or off road", so lateral contact is never at fault). Every clip agent is a road user: score 0.
+  agent once hit without fault is ignored afterwards. A lateral contact is at fault where the footprint is off
+  the clip's drivable area (with a map; without one never); NAVSIM's "in multiple lanes" half of that rule needs
+  lanes, which clips do not store. Every clip agent is a road user: score 0.
 - **TTC**: the ego box at each time, pushed along its heading at its speed by 0 and 0.5 s (NAVSIM: 0, 0.3, 0.6,
   0.9 s at 10 Hz), overlapping an agent box of that later time that lies ahead (within 30 degrees of the ego's
   heading) -> 0.
@@ -33,7 +34,8 @@ module scores the proposal's own poses against the clip's agent boxes and, where
   and NAVSIM then tracks the result with its LQR/bicycle simulator, which is not modelled) and every corner of
   the footprint at each of them must lie strictly inside some drivable polygon (``_calculate_ego_area``: a
   corner in no polygon is off road; ``_calculate_drivable_area_compliance``: off road at any time -> 0).
-  Without a map DAC := 1; :func:`map_flags` says which clips of a batch used one.
+  Without a map DAC := 1; :func:`map_flags` says which clips of a batch used one. With a map, a lateral contact
+  at a pose whose footprint is off the drivable area is at fault (NAVSIM's ``NON_DRIVABLE_AREA`` rule).
 
 Frames: everything is in the clip's current ego frame (FLU, x forward, y left), headings in radians, CCW.
 Vectorised over (B, R) in float64 numpy; the torch entry point converts at its boundary.
@@ -287,9 +289,11 @@ def overlaps(poses, boxes, valid, origin_to_centre, shift=None) -> np.ndarray:
     return hit & valid[:, None]
 
 
-def no_at_fault_collision(poses, speeds, boxes, valid, origin_to_centre, hit=None) -> tuple:
+def no_at_fault_collision(poses, speeds, boxes, valid, origin_to_centre, hit=None, off_road=None) -> tuple:
     """NC per proposal (B, R) in {0, 1} and the first at-fault time index (B, R) (-1 = none), see the module
-    docstring; ``speeds`` (B, R, T) ego speeds at the poses; ``hit`` (B, R, T, N): :func:`overlaps`, if known."""
+    docstring; ``speeds`` (B, R, T) ego speeds at the poses; ``hit`` (B, R, T, N): :func:`overlaps`, if known;
+    ``off_road`` (B, R, T) bool: the footprint leaves the drivable area there (a lateral contact is then at
+    fault, NAVSIM's non-drivable-area rule); None = never."""
     B, R, T, _ = poses.shape
     if hit is None:
         hit = overlaps(poses, boxes, valid, origin_to_centre)
@@ -306,7 +310,9 @@ def no_at_fault_collision(poses, speeds, boxes, valid, origin_to_centre, hit=Non
             track_stopped = agent_speeds(boxes, valid)[bi, ti, ni] <= TRACK_STOPPED_SPEED  # NaN: moving
             behind = relative_angle(pose[:, :2], pose[:, 2], box[:, :2]) > math.radians(BEHIND_DEG)
         ego_stopped = speeds[bi, ri, ti] <= EGO_STOPPED_SPEED
-        at_fault[idx] = ~ego_stopped & (track_stopped | (~behind & bumper))
+        off = off_road[bi, ri, ti] if off_road is not None else np.zeros(bi.shape, bool)
+        # lateral = neither a stopped track, nor from behind, nor on the bumper: at fault only off road
+        at_fault[idx] = ~ego_stopped & (track_stopped | (~behind & bumper) | (~behind & ~bumper & off))
     ignored = np.zeros((B, R, boxes.shape[2]), bool)
     first = np.full((B, R), -1)
     for t in range(T):
@@ -364,13 +370,12 @@ def dense_poses(poses, samples_per_step: int = int(round(STEP_S / DENSE_STEP_S))
     return p[..., i, :] * (1 - w) + p[..., i + 1, :] * w
 
 
-def drivable_area_compliance(poses, polygons, origin_to_centre: float) -> np.ndarray:
-    """DAC (R,) in {0, 1} of one clip's proposals ``poses`` (R, T+1, 3) (current pose first) against its drivable
-    ``polygons`` (shapely, current ego frame): 1 when every footprint corner at every 10 Hz pose lies inside."""
-    dense = dense_poses(poses)
-    inside = drivable.footprints_inside(polygons, dense, front=origin_to_centre + EGO_LENGTH / 2,
-                                        rear=EGO_LENGTH / 2 - origin_to_centre, half_width=EGO_WIDTH / 2)
-    return inside.all(axis=-1).astype(np.float64)
+def on_drivable_area(poses, polygons, origin_to_centre: float) -> np.ndarray:
+    """(R, 5T+1) bool at 10 Hz: every footprint corner of one clip's proposals ``poses`` (R, T+1, 3) (current
+    pose first), interpolated by :func:`dense_poses`, lies inside its drivable ``polygons`` (shapely, current ego
+    frame). DAC is its all() over time; sample 5k is pose k."""
+    return drivable.footprints_inside(polygons, dense_poses(poses), front=origin_to_centre + EGO_LENGTH / 2,
+                                      rear=EGO_LENGTH / 2 - origin_to_centre, half_width=EGO_WIDTH / 2)
 
 
 def map_flags(batch: dict) -> np.ndarray:
@@ -464,15 +469,18 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
     kin = kinematics(poses)
     speeds = kin["speed"][..., kin["knot"]]  # (B, R, T+1)
     o2c = inputs["origin_to_centre"]
-    hit = overlaps(poses, boxes, valid, o2c)  # (B, R, T+1, N)
-    nc, _ = no_at_fault_collision(poses, speeds, boxes, valid, o2c, hit)
-    ttc = time_to_collision(poses, speeds, boxes, valid, o2c, hit)
-    comf = comfort(kin)
     dac = np.ones((B, R))
+    off_road = np.zeros((B, R, T + 1), bool)
     polygons = inputs.get("polygons") or [None] * B
     from_map = np.array([p is not None for p in polygons], bool)
     for b in np.flatnonzero(from_map):
-        dac[b] = drivable_area_compliance(poses[b], polygons[b], float(o2c[b]))
+        on = on_drivable_area(poses[b], polygons[b], float(o2c[b]))  # (R, 5T+1)
+        dac[b] = on.all(axis=-1)
+        off_road[b] = ~on[:, kin["knot"]]
+    hit = overlaps(poses, boxes, valid, o2c)  # (B, R, T+1, N)
+    nc, _ = no_at_fault_collision(poses, speeds, boxes, valid, o2c, hit, off_road)
+    ttc = time_to_collision(poses, speeds, boxes, valid, o2c, hit)
+    comf = comfort(kin)
     expert = np.concatenate([np.zeros((B, 1, 2)), inputs["trajectory"][:, :, :2]], axis=1)  # (B, T+1, 2)
     p = np.maximum(progress_along(expert, prop[:, :, -1, :2]), 0.0)
     p_exp = np.linalg.norm(np.diff(expert, axis=1), axis=-1).sum(-1)[:, None]  # its own end's arc length

@@ -242,3 +242,20 @@ def test_validation_drivable_area_check(converted):
         for c in clips:
             drivable_area.check_clip(dict(c, map=_moved(c["map"], **bad)), th, checks)
         assert checks["geometry.drivable_area"].status == FAIL, bad
+
+
+def test_lateral_contact_is_at_fault_off_road_only():
+    # the ego drifts left to y = 2 at 4 s; a car driving alongside at y = 3.6 (moving, not behind, not on the
+    # bumper) is touched laterally at the end. On a 4 m road the ego is then off road (at fault), on a 20 m road not
+    ego = _straight(10.0, y_end=2.0)
+    ego[:, 2] = math.atan2(2.0 / 4.0, 10.0)
+    car = np.zeros((1, 9, 1, 7), np.float32)
+    for k in range(9):
+        car[0, k, 0] = [10.0 * 0.5 * k + 1.0, 3.6, 0.8, 4.5, 2.0, 1.6, 0.0]
+    for width, nc in ((2.0, 0.0), (10.0, 1.0)):
+        batch = _batch(ego, [_map_of(shapely.box(-10.0, -width, 60.0, width))])
+        batch["agents"] = {"boxes": car, "valid": np.ones((1, 9, 1), bool)}
+        sub = st.pdm_subscores(ego[None, None], st.clip_inputs(batch))
+        assert sub["collision"][0, 0] and sub["nc"][0, 0] == nc, width
+    batch["map"] = [None]
+    assert st.pdm_subscores(ego[None, None], st.clip_inputs(batch))["nc"][0, 0] == 1.0
