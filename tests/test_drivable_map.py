@@ -259,3 +259,34 @@ def test_lateral_contact_is_at_fault_off_road_only():
         assert sub["collision"][0, 0] and sub["nc"][0, 0] == nc, width
     batch["map"] = [None]
     assert st.pdm_subscores(ego[None, None], st.clip_inputs(batch))["nc"][0, 0] == 1.0
+
+
+@pytest.mark.parametrize("fault", ["rotated", "shifted"])
+def test_validation_fails_on_a_map_read_in_the_wrong_frame(raw, tmp_path, monkeypatch, world, fault):
+    """The map read rotated by 90 degrees (about the centre of the log's route) or shifted 10 m across the road
+    (at the log's first pose; along it, a straight road would hide the shift), at its origin: the source's
+    reader, in an in-process conversion."""
+    from shapely import affinity
+
+    from gwdata.sources import nuplan_maps
+    from gwdata.validate import validate
+    from gwdata.validate.findings import FAIL
+
+    real = nuplan_maps.load_drivable
+    yaw = world.ego_state(9.0)["yaw"]
+    across = 10.0 * np.array([-math.sin(yaw), math.cos(yaw)])
+
+    def wrong(path, bbox_xy, margin_m=nuplan_maps.QUERY_HALF_SIZE_M):
+        area = real(path, bbox_xy, margin_m)
+        x0, y0 = (bbox_xy[0] + bbox_xy[2]) / 2, (bbox_xy[1] + bbox_xy[3]) / 2
+        moved = [affinity.rotate(p, 90.0, origin=(x0, y0)) if fault == "rotated" else affinity.translate(p, *across)
+                 for p in area.polygons]
+        return drivable.DrivableArea(moved, area.layers, area.ids, area.half_size)
+
+    monkeypatch.setattr(nuplan_maps, "load_drivable", wrong)
+    out = tmp_path / "out"
+    s = convert("openscene", str(raw), out, OPTS, _opts(maps=str(raw / "maps")), workers=1, progress=False,
+                echo=lambda *a, **k: None)
+    assert s.map_clips > 0 and not s.errors
+    chk = validate(out, workers=1, progress=False).sources[0].result.checks["geometry.drivable_area"]
+    assert chk.status == FAIL and chk.worst < 0.5, (chk.counts, chk.worst)
