@@ -207,7 +207,7 @@ def test_evaluate_reports_map_based_dac(converted):
     pl = res["sources"]["openscene"]["planning"]
     assert pl["expert"]["dac"] == 1.0  # the human drive stays on the synthetic world's road
     md = report.markdown(dict(res, checkpoint=None, data=str(out)))
-    assert f"{len(clips)} with a drivable-area map" in md and "DAC from the drivable-area map" in md
+    assert f"per source: openscene {len(clips)}" in md and f"DAC from the drivable-area map of all {len(clips)}" in md
     # the same plans with the map moved 10 m to the left: the expert now leaves the road
     ds = gwdata.open_dataset(out)
     batch = gwdata.mix.collate([ds[i] for i in range(len(ds))])

@@ -53,8 +53,7 @@ def _order(methods):
 
 def source_tables(name: str, res: dict, clips: int, map_clips=None) -> list:
     """Markdown lines for one source (or all sources together); ``map_clips``: how many carry a map."""
-    out = [f"## {name} ({clips} clips" + ("" if map_clips is None else f", {map_clips} with a drivable-area map")
-           + ")", ""]
+    out = [f"## {name} ({clips} clips)", ""]
     vd = res.get("video_depth", {})
     if vd:
         out += ["Video depth (frames the model saw; per-clip alignment; Abs Rel lower is better, δ < 1.25 in %):",
@@ -91,8 +90,8 @@ def source_tables(name: str, res: dict, clips: int, map_clips=None) -> list:
         out += _table(head, rows)
     pl = res.get("planning", {})
     if pl:
-        dac = ("DAC := 1 (no clip has a map)" if not map_clips else
-               "DAC from the drivable-area map" + ("" if map_clips == clips else
+        dac = ("DAC := 1 (no clip has a drivable-area map)" if not map_clips else
+               "DAC from the drivable-area map" + (f" of all {clips} clips" if map_clips == clips else
                                                    f" on the {map_clips} clips that have one, := 1 elsewhere"))
         out += ["Planning (clips with an expert trajectory; L2 in m at the horizon's waypoint; collision rate in % "
                 f"of clips with any ego-box overlap up to the horizon; PDM approximation, {dac}; the expert log's "
