@@ -127,6 +127,7 @@ def points_inside(polygons, points) -> np.ndarray:
     pts = np.asarray(points, np.float64)
     flat = pts.reshape(-1, 2)
     inside = np.zeros(len(flat), bool)
+    shapely.prepare(list(polygons))  # an edge index per polygon: a test costs log(vertices), not all of them
     for p in polygons:
         todo = ~inside
         if not todo.any():
