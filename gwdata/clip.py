@@ -321,7 +321,8 @@ def _map_arrays(m: dict) -> dict:
     if problem:
         raise ValueError(f"clip field map: {problem}")
     return {"vertices": np.asarray(m["vertices"], np.float32).reshape(-1, 2),
-            "ring_start": np.asarray(m["ring_start"], np.int32), "ring_polygon": np.asarray(m["ring_polygon"], np.int32),
+            "ring_start": np.asarray(m["ring_start"], np.int32),
+            "ring_polygon": np.asarray(m["ring_polygon"], np.int32),
             "layer": np.asarray(m["layer"], dtype=str), "id": np.asarray(m["id"], dtype=str)}
 
 
