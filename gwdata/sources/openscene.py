@@ -28,8 +28,9 @@ blobs (navtrain ships only history + current frames) keep their would-be paths s
 
 Maps (``--maps MAPS_ROOT``, NAVSIM's ``NUPLAN_MAPS_ROOT``): each log's ``map_location`` names its nuPlan map;
 the drivable polygons near the log's route are read once per log (:mod:`gwdata.sources.nuplan_maps`) and every
-clip stores those NAVSIM's +-100 m query would return around its current pose. The ego poses are in the map's
-projected (UTM) frame. A log whose map is missing converts without one (the summary says so); a map file that
+clip stores those NAVSIM's +-100 m query would return around its current pose (centred on the rear axle; NAVSIM
+centres it on the footprint's centre, 1.46 m ahead, so a polygon within 1.46 m of the square's edge may differ).
+The ego poses are in the map's projected (UTM) frame. A log whose map is missing converts without one (the summary says so); a map file that
 does not match the nuPlan schema fails its logs with a one-line error naming the file.
 
 Scene filters (``--scene-filter``): a NAVSIM scene-filter YAML (``tokens``, ``log_names``) or a plain text list of
