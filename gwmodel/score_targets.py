@@ -1,4 +1,4 @@
-"""Map-free approximation of NAVSIM's PDM score per trajectory proposal, from what one clip holds.
+"""Approximation of NAVSIM's PDM score per trajectory proposal, from what one clip holds.
 
 NAVSIM (v1 PDMS, navsim ``pdm_scorer.py``) scores a proposal by simulating it at 10 Hz with an LQR tracker and a
 kinematic bicycle model on the nuPlan map, then combines
@@ -6,8 +6,9 @@ kinematic bicycle model on the nuPlan map, then combines
     PDMS = NC * DAC * (5 EP + 5 TTC + 2 C) / 12
 
 with NC no at-fault collision, DAC drivable-area compliance, EP ego progress, TTC time-to-collision within
-bound and C comfort. A clip carries no map and no simulator, so this module scores the proposal's own poses
-against the clip's agent boxes (docs/training.md, "Score targets", lists every difference from NAVSIM):
+bound and C comfort. A clip carries no simulator, no route and, unless converted with maps, no map, so this
+module scores the proposal's own poses against the clip's agent boxes and, where it has one, its drivable area
+(docs/training.md, "Score targets", lists every difference from NAVSIM):
 
 - **states**: the current ego pose (origin) plus the T = 8 proposal poses at 0.5 s, i.e. the 9 times at which
   ``agents["boxes"]`` are given; velocities and accelerations come from a C2 not-a-knot cubic spline through
@@ -16,8 +17,9 @@ against the clip's agent boxes (docs/training.md, "Score targets", lists every d
   centre is 1.461 m ahead of a rear-axle origin and at a box-centre origin.
 - **NC**: an oriented-box overlap with an agent counts as at fault unless the ego is stopped, or the agent is
   behind the ego (rear-ended), or the contact is lateral (not on the front bumper) with a moving agent; an
-  agent once hit without fault is ignored afterwards (NAVSIM's rules with no map: the ego is never "in multiple
-  lanes or off road", so lateral contact is never at fault). Every clip agent is a road user: score 0.
+  agent once hit without fault is ignored afterwards. A lateral contact is at fault where the footprint is off
+  the clip's drivable area (with a map; without one never); NAVSIM's "in multiple lanes" half of that rule needs
+  lanes, which clips do not store. Every clip agent is a road user: score 0.
 - **TTC**: the ego box at each time, pushed along its heading at its speed by 0 and 0.5 s (NAVSIM: 0, 0.3, 0.6,
   0.9 s at 10 Hz), overlapping an agent box of that later time that lies ahead (within 30 degrees of the ego's
   heading) -> 0.
@@ -26,7 +28,14 @@ against the clip's agent boxes (docs/training.md, "Score targets", lists every d
   when that maximum exceeds 5 m, else 1 (0 where m = NC * DAC = 0).
 - **C**: NAVSIM's six comfort bounds (pdm_comfort_metrics.py) on the spline's longitudinal and lateral
   acceleration, acceleration-magnitude jerk, longitudinal jerk, yaw rate and yaw acceleration, all strict.
-- **DAC** := 1.
+- **DAC**: where the clip holds its drivable area (``batch["map"]``, the polygons NAVSIM's +-100 m query
+  returns: roadblocks, intersections, car parks), the poses interpolated to 10 Hz (linearly in x, y and the
+  unwrapped heading; that nuPlan's ``InterpolatedTrajectory`` interpolates states linearly is unverified here,
+  and NAVSIM then tracks the result with its LQR/bicycle simulator, which is not modelled) and every corner of
+  the footprint at each of them must lie strictly inside some drivable polygon (``_calculate_ego_area``: a
+  corner in no polygon is off road; ``_calculate_drivable_area_compliance``: off road at any time -> 0).
+  Without a map DAC := 1; :func:`map_flags` says which clips of a batch used one. With a map, a lateral contact
+  at a pose whose footprint is off the drivable area is at fault (NAVSIM's ``NON_DRIVABLE_AREA`` rule).
 
 Frames: everything is in the clip's current ego frame (FLU, x forward, y left), headings in radians, CCW.
 Vectorised over (B, R) in float64 numpy; the torch entry point converts at its boundary.
@@ -38,6 +47,8 @@ import functools
 import math
 
 import numpy as np
+
+from gwdata import drivable
 
 STEP_S = 0.5  # clip trajectories and agent boxes: 0.5 s apart (docs/clip-format.md)
 DENSE_STEP_S = 0.1  # NAVSIM simulates and scores at 10 Hz
@@ -278,9 +289,11 @@ def overlaps(poses, boxes, valid, origin_to_centre, shift=None) -> np.ndarray:
     return hit & valid[:, None]
 
 
-def no_at_fault_collision(poses, speeds, boxes, valid, origin_to_centre, hit=None) -> tuple:
+def no_at_fault_collision(poses, speeds, boxes, valid, origin_to_centre, hit=None, off_road=None) -> tuple:
     """NC per proposal (B, R) in {0, 1} and the first at-fault time index (B, R) (-1 = none), see the module
-    docstring; ``speeds`` (B, R, T) ego speeds at the poses; ``hit`` (B, R, T, N): :func:`overlaps`, if known."""
+    docstring; ``speeds`` (B, R, T) ego speeds at the poses; ``hit`` (B, R, T, N): :func:`overlaps`, if known;
+    ``off_road`` (B, R, T) bool: the footprint leaves the drivable area there (a lateral contact is then at
+    fault, NAVSIM's non-drivable-area rule); None = never."""
     B, R, T, _ = poses.shape
     if hit is None:
         hit = overlaps(poses, boxes, valid, origin_to_centre)
@@ -297,7 +310,9 @@ def no_at_fault_collision(poses, speeds, boxes, valid, origin_to_centre, hit=Non
             track_stopped = agent_speeds(boxes, valid)[bi, ti, ni] <= TRACK_STOPPED_SPEED  # NaN: moving
             behind = relative_angle(pose[:, :2], pose[:, 2], box[:, :2]) > math.radians(BEHIND_DEG)
         ego_stopped = speeds[bi, ri, ti] <= EGO_STOPPED_SPEED
-        at_fault[idx] = ~ego_stopped & (track_stopped | (~behind & bumper))
+        off = off_road[bi, ri, ti] if off_road is not None else np.zeros(bi.shape, bool)
+        # lateral = neither a stopped track, nor from behind, nor on the bumper: at fault only off road
+        at_fault[idx] = ~ego_stopped & (track_stopped | (~behind & bumper) | (~behind & ~bumper & off))
     ignored = np.zeros((B, R, boxes.shape[2]), bool)
     first = np.full((B, R), -1)
     for t in range(T):
@@ -338,6 +353,38 @@ def time_to_collision(poses, speeds, boxes, valid, origin_to_centre, hit=None) -
             ttc[bi[ahead], ri[ahead]] = 0.0
             ignored[bi[~ahead], ri[~ahead], ni[~ahead]] = True
     return ttc
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Drivable area
+
+
+def dense_poses(poses, samples_per_step: int = int(round(STEP_S / DENSE_STEP_S))) -> np.ndarray:
+    """Poses (..., n+1, 3) at STEP_S -> (..., n*k+1, 3) at STEP_S / k: linear in x, y and the unwrapped heading."""
+    p = np.asarray(poses, np.float64).copy()
+    p[..., 2] = np.unwrap(p[..., 2], axis=-1)
+    n = p.shape[-2] - 1
+    u = np.arange(n * samples_per_step + 1) / samples_per_step
+    i = np.minimum(np.floor(u).astype(int), n - 1)
+    w = (u - i)[:, None]
+    return p[..., i, :] * (1 - w) + p[..., i + 1, :] * w
+
+
+def on_drivable_area(poses, polygons, origin_to_centre: float) -> np.ndarray:
+    """(R, 5T+1) bool at 10 Hz: every footprint corner of one clip's proposals ``poses`` (R, T+1, 3) (current
+    pose first), interpolated by :func:`dense_poses`, lies inside its drivable ``polygons`` (shapely, current ego
+    frame). DAC is its all() over time; sample 5k is pose k."""
+    return drivable.footprints_inside(polygons, dense_poses(poses), front=origin_to_centre + EGO_LENGTH / 2,
+                                      rear=EGO_LENGTH / 2 - origin_to_centre, half_width=EGO_WIDTH / 2)
+
+
+def map_flags(batch: dict) -> np.ndarray:
+    """(B,) bool: which clips of a collated batch hold a drivable area (their DAC comes from the map)."""
+    maps = batch.get("map")
+    B = len(batch.get("meta") or []) or (len(maps) if maps is not None else 0)
+    if maps is None:
+        return np.zeros(B, bool)
+    return np.array([m is not None for m in maps], bool)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -389,7 +436,10 @@ def clip_inputs(batch: dict) -> dict:
     for b in range(B):
         name = meta[b].get("ego_origin", "rear_axle") if b < len(meta) else "rear_axle"
         origin.append(ORIGIN_TO_CENTRE.get(name, REAR_AXLE_TO_CENTRE))
-    return {"trajectory": traj, "boxes": boxes, "valid": valid, "origin_to_centre": np.asarray(origin, np.float64)}
+    maps = batch.get("map") or [None] * B
+    polygons = [drivable.polygons_of({k: _np(v) for k, v in m.items()}) if m is not None else None for m in maps]
+    return {"trajectory": traj, "boxes": boxes, "valid": valid, "origin_to_centre": np.asarray(origin, np.float64),
+            "polygons": polygons}
 
 
 def with_current_pose(trajectories) -> np.ndarray:
@@ -402,8 +452,9 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
     """Numpy core of :func:`score_targets`: proposals (B, R, T, 3) float64 and :func:`clip_inputs`' dict.
 
     Returns (B, R) float64 arrays ``score``, ``nc``, ``dac``, ``ep``, ``ttc``, ``comfort``, plus ``collision``
-    (bool, the ego box overlaps any agent box at any of the T+1 times, fault or not) and ``progress`` (metres
-    along the expert path). Where the expert trajectory is unknown, ``ep`` and ``score`` are NaN.
+    (bool, the ego box overlaps any agent box at any of the T+1 times, fault or not), ``progress`` (metres
+    along the expert path) and ``dac_from_map`` (B,) bool (DAC from the clip's map; elsewhere DAC := 1). Where
+    the expert trajectory is unknown, ``ep`` and ``score`` are NaN.
     """
     prop = np.asarray(proposals, np.float64)
     B, R, T, _ = prop.shape
@@ -418,11 +469,18 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
     kin = kinematics(poses)
     speeds = kin["speed"][..., kin["knot"]]  # (B, R, T+1)
     o2c = inputs["origin_to_centre"]
+    dac = np.ones((B, R))
+    off_road = np.zeros((B, R, T + 1), bool)
+    polygons = inputs.get("polygons") or [None] * B
+    from_map = np.array([p is not None for p in polygons], bool)
+    for b in np.flatnonzero(from_map):
+        on = on_drivable_area(poses[b], polygons[b], float(o2c[b]))  # (R, 5T+1)
+        dac[b] = on.all(axis=-1)
+        off_road[b] = ~on[:, kin["knot"]]
     hit = overlaps(poses, boxes, valid, o2c)  # (B, R, T+1, N)
-    nc, _ = no_at_fault_collision(poses, speeds, boxes, valid, o2c, hit)
+    nc, _ = no_at_fault_collision(poses, speeds, boxes, valid, o2c, hit, off_road)
     ttc = time_to_collision(poses, speeds, boxes, valid, o2c, hit)
     comf = comfort(kin)
-    dac = np.ones((B, R))
     expert = np.concatenate([np.zeros((B, 1, 2)), inputs["trajectory"][:, :, :2]], axis=1)  # (B, T+1, 2)
     p = np.maximum(progress_along(expert, prop[:, :, -1, :2]), 0.0)
     p_exp = np.linalg.norm(np.diff(expert, axis=1), axis=-1).sum(-1)[:, None]  # its own end's arc length
@@ -436,22 +494,24 @@ def pdm_subscores(proposals, inputs: dict) -> dict:
     score = m * (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["comfort"] * comf) / wsum
     collision = hit.any(axis=(-1, -2))
     return {"score": score, "nc": nc, "dac": dac, "ep": ep, "ttc": ttc, "comfort": comf,
-            "collision": collision, "progress": p}
+            "collision": collision, "progress": p, "dac_from_map": from_map}
 
 
 def score_targets(proposals, batch: dict) -> dict:
-    """Map-free PDM-score approximation per proposal: the scoring head's BCE targets.
+    """PDM-score approximation per proposal: the scoring head's BCE targets.
 
     Args:
         proposals: (B, R, T, 3) (x, y, heading) in the current ego frame at 0.5 s steps (T = 8), torch or
             numpy; gradients are not kept (targets).
         batch: a collated batch (``gwdata.mix.collate``): ``trajectory`` (B, 8, 3) the expert, ``agents``
-            {``boxes`` (B, 9, N, 7), ``valid`` (B, 9, N)} and ``meta[b]["ego_origin"]``.
+            {``boxes`` (B, 9, N, 7), ``valid`` (B, 9, N)}, ``meta[b]["ego_origin"]`` and, optionally, ``map``
+            (B packed drivable areas or None).
     Returns:
         dict of (B, R) ``score`` = NC * DAC * (5 EP + 5 TTC + 2 C) / 12 and the sub-scores ``nc``, ``dac``,
         ``ep``, ``ttc``, ``comfort``, in [0, 1]; torch float32 on the proposals' device when the proposals
         are a tensor, else float64 numpy. ``score`` and ``ep`` are NaN for clips without an expert trajectory
-        (mask them out of the loss).
+        (mask them out of the loss). Which clips' DAC came from their map is :func:`map_flags` of the batch
+        (the others keep DAC := 1).
     """
     out = pdm_subscores(_np(proposals).astype(np.float64), clip_inputs(batch))
     out = {k: out[k] for k in ("score",) + SUBSCORES}

@@ -200,7 +200,7 @@ def evaluate(model, cfg, stage: str, sources: list, device="cpu", batch_size: in
         bar.close()
     ref = rows.maps()
     pools = Pools()
-    counts = {}
+    counts, map_counts = {}, {}
     bar = progress(sum(len(v) for v in kept.values()), "model and baselines (pass 2 of 2)") if progress else None
     for src in sources:
         ds = open_dataset(src.path)
@@ -212,6 +212,7 @@ def evaluate(model, cfg, stage: str, sources: list, device="cpu", batch_size: in
             counts[src.name] += len(clips)
             if clips:
                 batch = collate(clips)
+                map_counts[src.name] = map_counts.get(src.name, 0) + int(st.map_flags(batch).sum())
                 out = None
                 if model is not None:
                     with torch.no_grad():
@@ -221,7 +222,8 @@ def evaluate(model, cfg, stage: str, sources: list, device="cpu", batch_size: in
                 bar.update(len(chunk))
     if bar:
         bar.close()
-    result = {"clips": counts, "sources": {s.name: pools.result(s.name) for s in sources}, ALL: pools.result(ALL)}
+    result = {"clips": counts, "map_clips": {s.name: map_counts.get(s.name, 0) for s in sources},
+              "sources": {s.name: pools.result(s.name) for s in sources}, ALL: pools.result(ALL)}
     if skipped:
         result["skipped"] = skipped
     return result
