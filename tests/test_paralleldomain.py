@@ -372,7 +372,9 @@ def test_nan_pose_fails_its_scene_naming_the_file_and_the_others_convert(raw, tm
     assert sorted(_by_scene(tmp_path / "out")) == ["scene_000001"]
     (fail,) = map(json.loads, open(tmp_path / "out" / "failures.jsonl"))
     assert fail["scene"] == "scene_000011" and len(fail["error"].splitlines()) == 1
-    assert fail["error"].startswith(f"{sj}: datum {datum['key']} (sensor yaw-0): bad pose (pose is not finite")
+    # the file is named relative to --root, as by every source
+    assert fail["error"].startswith(f"{os.path.relpath(sj, root)}: datum {datum['key']} (sensor yaw-0): bad pose "
+                                    "(pose is not finite")
     # a calibration extrinsic with a NaN (here a bare JSON NaN) names the calibration file and the sensor
     calib["extrinsics"][calib["names"].index("yaw-60")]["rotation"]["qz"] = float("nan")
     json.dump(calib, open(cal, "w"))
