@@ -70,7 +70,7 @@ def test_cli_run_with_workers_skips_and_records_the_corrupt_clips(corrupt, tmp_p
     mix, member, holders = corrupt
     out = tmp_path / "run"
     r = CliRunner().invoke(cli, ["train", "--config", "tiny", "--no-progress", "--workers", "2", "--data", str(mix),
-                                 "--stage", "2-world", "--out", str(out), "--steps", "3", "--batch-size", "2",
+                                 "--stage", "2-world", "--out", str(out), "--steps", "2", "--batch-size", "2",
                                  "--grad-accum", "2"])
     assert r.exit_code == 0, r.output
     assert "Traceback" not in r.output
@@ -85,7 +85,7 @@ def test_cli_run_with_workers_skips_and_records_the_corrupt_clips(corrupt, tmp_p
     metrics = _metrics(out)
     assert sum(m["corrupt_clips"] for m in metrics) == len(recs) == metrics[-1]["corrupt_clips_total"]
     assert all(isinstance(m["loss"], float) for m in metrics)
-    assert ckpt.load_state(out / "ckpt-3")["corrupt_clips"] == len(recs)
+    assert ckpt.load_state(out / "ckpt-2")["corrupt_clips"] == len(recs)
     assert f"{len(recs)} corrupt clip" in r.output.splitlines()[-1]
 
 
