@@ -6,7 +6,8 @@ Rows, all in one run over the same shards (page cache warm after the first read;
 - ``raw read``: every shard file read sequentially in 4 MiB blocks (the disk / page-cache floor).
 - ``webdataset``: plain ``webdataset.WebDataset(shards, shardshuffle=False)`` iterated in order, each sample (a
   segment) expanded into its clips with ``gwdata.segment.expand_segment`` (same fields as the loader; each
-  frame decoded once per segment), no batching.
+  frame decoded once per segment), no batching; once more with every member checked against its dataset's index
+  (``expand_segment(..., index=ds)``, what ``expand_segments`` does).
 - ``MixDataset``: one epoch of the mix through ``ds.dataloader(num_workers=k)`` (random access through the
   per-clip index, exact mixture, resumable), collated into torch batches; also once without collation.
 
@@ -76,16 +77,20 @@ def bench_raw(shards) -> tuple:
     return time.perf_counter() - t, total
 
 
-def bench_wds(shards, fields, frames, batch_size=None) -> tuple:
-    """Plain sequential webdataset; with ``batch_size``, also collated like the loader (same collate)."""
+def bench_wds(shards, fields, frames, batch_size=None, indexes=None) -> tuple:
+    """Plain sequential webdataset; with ``batch_size``, also collated like the loader (same collate); with
+    ``indexes`` (the datasets, in shard order), every member CRC-checked against its dataset's index."""
     import webdataset as wds  # imported (and warmed) in main(), outside the timings
 
     t = time.perf_counter()
     n = nbytes = 0
     pending = []
-    for sample in wds.WebDataset([str(s) for s in shards], shardshuffle=False, empty_check=False):
+    parts = [([str(s) for s in shards], None)] if indexes is None else [(ds.shard_paths(), ds) for ds in indexes]
+    samples = (s for urls, ds in parts for s in (
+        (x, ds) for x in wds.WebDataset(urls, shardshuffle=False, empty_check=False)))
+    for sample, ds in samples:
         nbytes += sum(len(v) for k, v in sample.items() if not k.startswith("__"))
-        for clip in segment.expand_segment(sample, fields=fields, frames=frames):
+        for clip in segment.expand_segment(sample, fields=fields, frames=frames, index=ds):
             n += 1
             if batch_size:
                 pending.append(clip)
@@ -196,6 +201,8 @@ def main(argv=None):
         specs = [
             ("raw read (shard bytes)", "-", lambda: (lambda r: (r[0], total_clips, r[1]))(bench_raw(shards))),
             ("webdataset.WebDataset + decode", "0", lambda: bench_wds(shards, fields, frames)),
+            ("webdataset.WebDataset + decode, CRC-checked against the index (expand_segments)", "0",
+             lambda: bench_wds(shards, fields, frames, indexes=dsets)),
             ("MixDataset, no collate", "0",
              lambda: bench_loader(mix_path, 0, fields, frames, bs, bytes_per_clip, collate=False)),
             ("webdataset.WebDataset + decode + collate", "0",
