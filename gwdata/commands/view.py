@@ -13,13 +13,13 @@ import click
               help="Clips per source, evenly spaced through its index.")
 @click.option("--clip", "keys", multiple=True, metavar="KEY",
               help="Show the clip with this key (repeatable; overrides --clips). gwdata inspect PATH --clip N "
-                   "prints clip N's key.")
+                   "prints clip N's key. Default: none, --clips picks them.")
 @click.option("--source", "only_sources", multiple=True, metavar="NAME",
-              help="Only this source of a mix manifest (repeatable).")
+              help="Only this source of a mix manifest (repeatable; default: every source).")
 @click.option("--out", "out", default=None, type=click.Path(dir_okay=False),
               help="The recording to write (default ./view-<name>.rrd, name = the dataset folder or mix).")
 @click.option("--checkpoint", "checkpoint", default=None, type=click.Path(),
-              help="Also log this gwdata train checkpoint's predictions (a ckpt-<step> folder or a run folder).")
+              help="Also log this gwdata train checkpoint's predictions (a ckpt-<step> folder or a run folder; default: none, the truth only).")
 @click.option("--device", "device", default="cpu", show_default=True,
               help="torch device for --checkpoint.")
 def view(path, per_source, keys, only_sources, out, checkpoint, device):
