@@ -268,9 +268,12 @@ def _same_clip(a: dict, b: dict) -> None:
     for k in a:
         if k == "meta":
             assert a[k] == b[k]
-        elif k == "agents":
+        elif k in ("agents", "map") and b[k] is not None:
+            assert list(a[k]) == list(b[k]), k
             for kk in b[k]:
                 np.testing.assert_array_equal(np.asarray(a[k][kk]), np.asarray(b[k][kk]), err_msg=kk)
+        elif b[k] is None:  # an optional member the clip does not carry (the drivable-area map)
+            assert a[k] is None, k
         else:
             assert a[k].dtype == b[k].dtype, k
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
