@@ -23,6 +23,7 @@ PATCH_EMBEDS = ("conv", "dinov2_vitl14_reg")
 # The DINOv2 ViT-L/14 patch embed fixes the token width (VGGT: only the conv embed respects embed_dim).
 VIT_WIDTH = {"dinov2_vitl14_reg": 1024}
 STAGES = ("1", "2-world", "2-plan", "3")
+STAGE3_BACKBONES = ("plan", "world")
 
 
 @dataclass
@@ -34,6 +35,10 @@ class BackboneConfig:
     to the batch forward and the streaming cache, so both stay equal.
     ``scale_normalize``: StreamVGGT's normalisation of predicted and target geometry by their mean point norm
     inside the depth/point losses. Off by default: clips are metric and planning needs metric geometry.
+    ``grad_checkpointing``: recompute each aggregator block (frame and global) in backward.
+    ``patch_embed_checkpointing``: recompute each block of a DINOv2 patch embed in backward whenever it trains
+    (StreamVGGT's ViT ``use_checkpoint``); a frozen patch embed keeps no activations either way, and the conv
+    embed has no blocks.
     """
 
     img_size: int = 518
@@ -49,6 +54,7 @@ class BackboneConfig:
     rope_freq: float = 100.0
     init_values: float = 0.01
     grad_checkpointing: bool = False
+    patch_embed_checkpointing: bool = True
     scale_normalize: bool = False
     window_frames: Optional[int] = None
 
@@ -62,7 +68,10 @@ class HeadsConfig:
     ``geometry_scale``: the one place metric units are scaled (DVGT's gt_scale_factor). Heads predict depth,
     points and camera translations in units of 1/geometry_scale metres (0.1: decametres, so typical driving
     depths sit near the activations' unit range); the model returns metres and the losses compare in the
-    heads' units."""
+    heads' units.
+
+    ``fp32``: the camera, depth and point heads run with autocast disabled on fp32 inputs (VGGT and StreamVGGT
+    do the same): under bf16 the depth's ``exp`` activation would move in steps of about 0.8 %."""
 
     dpt_features: int = 256
     dpt_out_channels: list = field(default_factory=lambda: [256, 512, 1024, 1024])
@@ -72,6 +81,7 @@ class HeadsConfig:
     camera_iters: int = 4
     camera_num_heads: int = 16
     geometry_scale: float = 0.1
+    fp32: bool = True
 
 
 @dataclass
@@ -116,7 +126,8 @@ class LossConfig:
     depth/points/wm: confidence-weighted L1 + ``grad_weight`` x gradient term (over ``grad_scales`` scales)
     - ``alpha`` log(conf); frames with fewer than ``min_valid_pixels`` valid pixels contribute 0.
     traj: per planner stage min over proposals of the mean L1 on (x, y, heading), stage j of N weighted
-    ``traj_decay ** (N - 1 - j)``; score: BCE with logits.
+    ``traj_decay ** (N - 1 - j)``; x and y differences are multiplied by ``traj_xy_scale`` (1.0: metres against
+    radians, as the paper writes the L1); score: BCE with logits.
     """
 
     camera_weight: float = 1.0
@@ -133,6 +144,7 @@ class LossConfig:
     grad_scales: int = 1
     min_valid_pixels: int = 100
     traj_decay: float = 0.5
+    traj_xy_scale: float = 1.0
 
 
 @dataclass
@@ -152,7 +164,14 @@ class OptimConfig:
 
 @dataclass
 class TrainConfig:
-    """Step counts of the paper's stages and the loop's bookkeeping."""
+    """Step counts of the paper's stages, what a run trains, and the loop's bookkeeping.
+
+    ``freeze``: freeze the patch embed and the camera and register tokens (StreamVGGT's src/train.py). None =
+    automatic: frozen when the weights come from an official checkpoint (``--pretrained``, or an ``--init`` run
+    that froze them), trained from random weights.
+    ``stage3_backbone``: which stage-2 run gives stage 3 its aggregator, camera/DPT heads and ego MLP ("plan" or
+    "world"); the planner always comes from 2-plan and the world model from 2-world (docs/training.md).
+    """
 
     steps_stage1: int = 23000
     steps_world: int = 47000
@@ -163,6 +182,8 @@ class TrainConfig:
     log_every: int = 50
     ckpt_every: int = 1000
     keep_last: int = 3
+    freeze: Optional[bool] = None
+    stage3_backbone: str = "plan"
 
 
 @dataclass
@@ -249,6 +270,8 @@ class GeoWorldADConfig:
         _require(0 < lo.camera_gamma <= 1 and 0 < lo.traj_decay <= 1, "loss.camera_gamma and loss.traj_decay "
                                                                       "must lie in (0, 1]")
         _require(len(lo.camera_component_weights) == 3, "loss.camera_component_weights needs 3 values (t, quat, fov)")
+        _require(math.isfinite(lo.traj_xy_scale) and lo.traj_xy_scale > 0,
+                 f"loss.traj_xy_scale must be > 0, got {lo.traj_xy_scale}")
         _require(lo.grad_scales >= 1 and lo.min_valid_pixels >= 1, "loss.grad_scales and loss.min_valid_pixels "
                                                                    "must be >= 1")
         o = self.optim
@@ -263,6 +286,8 @@ class GeoWorldADConfig:
             _require(getattr(t, name) >= 0, f"train.{name} must be >= 0")
         for name in ("batch_size", "grad_accum", "log_every", "ckpt_every", "keep_last"):
             _require(getattr(t, name) >= 1, f"train.{name} must be >= 1")
+        _require(t.stage3_backbone in STAGE3_BACKBONES, f"train.stage3_backbone must be one of "
+                                                        f"{list(STAGE3_BACKBONES)}, got {t.stage3_backbone!r}")
         return self
 
 

@@ -10,7 +10,8 @@ part of the graph even when nothing is valid (an exact 0 built from the predicti
 
 Depth and point maps are metric (metres, each frame's own camera coordinates, OpenCV). Losses compare them, and
 camera translations, in the heads' units (metres x ``heads.geometry_scale``), so Huber's delta and the
-confidence balance alpha mean the same as in the official training; the plain ``errors`` are in metres.
+confidence balance alpha mean the same as in the official training; trajectories compare in metres and radians
+(the paper's L1); the plain ``errors`` are in metres.
 StreamVGGT's per-clip normalisation by the mean point norm is ``backbone.scale_normalize`` (off by default).
 """
 
@@ -214,7 +215,7 @@ def wrap_angle(a: Tensor) -> Tensor:
 
 def proposal_l1(proposals: Tensor, gt: Tensor, xy_scale: float = 1.0) -> Tensor:
     """(B, R, T, 3), (B, T, 3) -> (B, R) mean L1 over waypoints and (x, y, heading); x, y differences are
-    multiplied by ``xy_scale`` (the heads' unit), heading differences wrap to (-pi, pi]."""
+    multiplied by ``xy_scale`` (1: metres), heading differences (radians) wrap to (-pi, pi]."""
     d = proposals - gt[:, None]
     d = torch.cat([d[..., :2] * xy_scale, wrap_angle(d[..., 2:])], dim=-1)
     return d.abs().mean(dim=(-1, -2))
@@ -222,15 +223,15 @@ def proposal_l1(proposals: Tensor, gt: Tensor, xy_scale: float = 1.0) -> Tensor:
 
 def trajectory_loss(trajectories: List[Tensor], gt: Tensor, valid: Tensor, cfg: GeoWorldADConfig) -> Tensor:
     """Per planner stage j of N: mean over valid clips of min_r L1(P_r^(j), gt), weighted
-    traj_decay^(N-1-j) and summed (earlier stages exponentially down-weighted). Positions compare in the heads'
-    unit (metres x heads.geometry_scale), like the rest of the geometry."""
+    traj_decay^(N-1-j) and summed (earlier stages exponentially down-weighted). x, y differences in metres x
+    ``loss.traj_xy_scale`` (1.0: the paper's L1 over metres and radians), heading in radians."""
     if not bool(valid.any()):
         return _zero(*trajectories)
     g = gt[valid]
     N = len(trajectories)
     total = 0.0
     for j, t in enumerate(trajectories):
-        l1 = proposal_l1(t[valid], g, cfg.heads.geometry_scale)
+        l1 = proposal_l1(t[valid], g, cfg.loss.traj_xy_scale)
         total = total + cfg.loss.traj_decay ** (N - 1 - j) * l1.min(dim=1).values.mean()
     return total
 
@@ -306,7 +307,7 @@ def compute_losses(out: dict, batch: dict, cfg: GeoWorldADConfig, stage: str,
             if bool(traj_ok.any()):
                 with torch.no_grad():
                     final = out["trajectory"][traj_ok]
-                    best = proposal_l1(final, gt_safe[traj_ok], cfg.heads.geometry_scale).argmin(dim=1)
+                    best = proposal_l1(final, gt_safe[traj_ok], cfg.loss.traj_xy_scale).argmin(dim=1)
                     chosen = final[torch.arange(final.shape[0], device=device), best]
                     errors["traj_l1"] = float((chosen[..., :2] - gt_safe[traj_ok][..., :2]).abs().mean())
             else:
