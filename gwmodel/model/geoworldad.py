@@ -7,6 +7,7 @@ backbone and heads equal the official StreamVGGT / VGGT layout (``aggregator.*``
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import List, Optional
 
@@ -59,7 +60,8 @@ class GeoWorldAD(nn.Module):
                                      num_register_tokens=b.num_register_tokens, patch_embed=b.patch_embed,
                                      qk_norm=b.qk_norm, rope_freq=b.rope_freq, init_values=b.init_values,
                                      keep_layers=set(self.layer_idx) | {b.depth - 1}, window_frames=b.window_frames,
-                                     grad_checkpointing=b.grad_checkpointing)
+                                     grad_checkpointing=b.grad_checkpointing,
+                                     patch_embed_checkpointing=b.patch_embed_checkpointing)
         self.camera_head = CameraHead(2 * C, trunk_depth=h.camera_trunk_depth, num_heads=h.camera_num_heads,
                                       mlp_ratio=b.mlp_ratio, init_values=b.init_values, num_iterations=h.camera_iters,
                                       window_frames=b.window_frames)
@@ -88,6 +90,16 @@ class GeoWorldAD(nn.Module):
         x = images.permute(0, 1, 4, 2, 3)
         return x.float() / 255.0 if images.dtype == torch.uint8 else x.float()
 
+    def _head_precision(self, device: torch.device):
+        """The context the camera/depth/point heads run in: autocast off with ``heads.fp32`` (VGGT, StreamVGGT)."""
+        return torch.autocast(device.type, enabled=False) if self.cfg.heads.fp32 else nullcontext()
+
+    def _head_inputs(self, layers):
+        """The aggregator outputs the heads read, in fp32 with ``heads.fp32`` (None entries stay None)."""
+        if not self.cfg.heads.fp32:
+            return layers
+        return [None if t is None else t.float() for t in layers]
+
     def _to_metres(self, x: Tensor) -> Tensor:
         return x / self.cfg.heads.geometry_scale
 
@@ -97,10 +109,16 @@ class GeoWorldAD(nn.Module):
         pose_list = [torch.cat([p[..., :3] / s, p[..., 3:]], dim=-1) for p in pose_list]
         return {"pose_enc_list": pose_list, "pose_enc": pose_list[-1]}
 
+    def _camera(self, layers, **kw):
+        """The camera head (see ``_head_precision``); returns what CameraHead returns."""
+        with self._head_precision(layers[-1].device):
+            return self.camera_head(self._head_inputs(layers[-1:]), **kw)
+
     def _geometry_heads(self, layers, psi: int, hw) -> dict:
-        toks = [layers[i][:, :, psi:] for i in self.layer_idx]
-        depth, depth_conf = self.depth_head(toks, hw)
-        points, points_conf = self.point_head(toks, hw)
+        toks = self._head_inputs([layers[i][:, :, psi:] for i in self.layer_idx])
+        with self._head_precision(toks[0].device):
+            depth, depth_conf = self.depth_head(toks, hw)
+            points, points_conf = self.point_head(toks, hw)
         return {"depth": self._to_metres(depth[..., 0]), "depth_conf": depth_conf,
                 "points": self._to_metres(points), "points_conf": points_conf}
 
@@ -111,7 +129,8 @@ class GeoWorldAD(nn.Module):
         q_fut, fut_tokens = self.world_model(geo, ego, psi)
         frozen = {n: p.detach() for n, p in self.depth_head.named_parameters()}
         frozen.update(dict(self.depth_head.named_buffers()))
-        fd, fc = torch.func.functional_call(self.depth_head, frozen, (fut_tokens, hw))
+        with self._head_precision(fut_tokens[0].device):
+            fd, fc = torch.func.functional_call(self.depth_head, frozen, (self._head_inputs(fut_tokens), hw))
         return {"q_fut": q_fut, "future_depth": self._to_metres(fd[..., 0]), "future_depth_conf": fc}
 
     def _plan(self, layers, ego: Tensor, q_fut: Optional[Tensor]) -> dict:
@@ -151,7 +170,7 @@ class GeoWorldAD(nn.Module):
         x = self._images(images, self.cfg.backbone.patch_size)
         hw = tuple(x.shape[-2:])
         layers, psi = self.aggregator(x)
-        pose_list = self.camera_head(layers)
+        pose_list = self._camera(layers)
         out = self._poses(pose_list)
         out.update(self._geometry_heads(layers, psi, hw))
         if stage == "1":
@@ -189,8 +208,7 @@ class GeoWorldAD(nn.Module):
         agg_past = None if state.key_frames is None else (state.key_frames, state.global_kv)
         layers, psi, g_kv = self.aggregator(x, past=agg_past, frame_offset=state.n_frames, return_kv=True, window=W)
         cam_past = None if state.key_frames is None else {"key_frames": state.key_frames, "kv": state.camera_kv}
-        pose_list, c_kv = self.camera_head(layers, frame_offset=state.n_frames, past=cam_past, return_kv=True,
-                                           window=W)
+        pose_list, c_kv = self._camera(layers, frame_offset=state.n_frames, past=cam_past, return_kv=True, window=W)
         out = self._poses(pose_list)
         out.update(self._geometry_heads(layers, psi, hw))
         if ego_status is not None and (self.world_model is not None or (plan and self.action_model is not None)):
