@@ -27,15 +27,17 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class Aggregator(nn.Module):
-    """Args follow VGGT's ``Aggregator``; ``keep_layers`` lists the rounds whose outputs callers need (others are
+    """Args follow VGGT's ``Aggregator`` (``grad_checkpointing``: the frame/global blocks;
+    ``patch_embed_checkpointing``: a DINOv2 patch embed's blocks while it trains); ``keep_layers`` lists the rounds whose outputs callers need (others are
     returned as None to save memory); ``window_frames`` bounds the causal global attention."""
 
     def __init__(self, img_size=518, patch_size=14, embed_dim=1024, depth=24, num_heads=16, mlp_ratio=4.0,
                  num_register_tokens=4, patch_embed="dinov2_vitl14_reg", qk_norm=True, rope_freq=100.0,
                  init_values=0.01, keep_layers: Optional[Sequence[int]] = None, window_frames: Optional[int] = None,
-                 grad_checkpointing: bool = False):
+                 grad_checkpointing: bool = False, patch_embed_checkpointing: bool = False):
         super().__init__()
-        self.patch_embed = build_patch_embed(patch_embed, img_size, patch_size, embed_dim, num_register_tokens)
+        self.patch_embed = build_patch_embed(patch_embed, img_size, patch_size, embed_dim, num_register_tokens,
+                                             grad_checkpointing=patch_embed_checkpointing)
         self.rope = RotaryPositionEmbedding2D(rope_freq) if rope_freq > 0 else None
         kw = dict(num_heads=num_heads, mlp_ratio=mlp_ratio, init_values=init_values, qk_norm=qk_norm, rope=self.rope)
         self.frame_blocks = nn.ModuleList([Block(embed_dim, **kw) for _ in range(depth)])

@@ -12,6 +12,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from .layers import Block
 
@@ -40,13 +41,16 @@ class DinoV2(nn.Module):
     ``pos_embed`` (1, 1 + g*g, C) is learnt on a g x g grid for ``img_size``; other grids get it bicubically
     resampled (antialiased), like VGGT's configuration of DINOv2 (no interpolation offset).
     LayerScale starts at 1.0 and LayerNorms use eps 1e-6, as VGGT builds it.
+    ``grad_checkpointing``: recompute each block in backward while the ViT trains (StreamVGGT's
+    ``use_checkpoint``); a frozen ViT builds no graph, so it has nothing to recompute.
     """
 
     def __init__(self, img_size: int = 518, patch_size: int = 14, embed_dim: int = 1024, depth: int = 24,
                  num_heads: int = 16, mlp_ratio: float = 4.0, num_register_tokens: int = 4,
-                 init_values: float = 1.0):
+                 init_values: float = 1.0, grad_checkpointing: bool = False):
         super().__init__()
         self.patch_size = patch_size
+        self.grad_checkpointing = grad_checkpointing
         self.num_register_tokens = num_register_tokens
         grid = img_size // patch_size
         self.patch_embed = PatchEmbed(patch_size, embed_dim)
@@ -85,17 +89,21 @@ class DinoV2(nn.Module):
         t = torch.cat([self.cls_token.expand(N, -1, -1), t], dim=1) + self._pos_embed(h, w, t.dtype)
         if self.register_tokens is not None:
             t = torch.cat([t[:, :1], self.register_tokens.expand(N, -1, -1), t[:, 1:]], dim=1)
+        recompute = self.grad_checkpointing and self.training and torch.is_grad_enabled() and \
+            any(p.requires_grad for p in self.blocks.parameters())
         for blk in self.blocks:
-            t = blk(t)
+            t = checkpoint(blk, t, use_reentrant=False) if recompute else blk(t)
         return self.norm(t)[:, 1 + self.num_register_tokens:]
 
 
-def build_patch_embed(kind: str, img_size: int, patch_size: int, embed_dim: int, num_register_tokens: int):
-    """"conv" -> PatchEmbed; "dinov2_vitl14_reg" -> DinoV2 ViT-L/14 with ``num_register_tokens`` registers."""
+def build_patch_embed(kind: str, img_size: int, patch_size: int, embed_dim: int, num_register_tokens: int,
+                      grad_checkpointing: bool = False):
+    """"conv" -> PatchEmbed; "dinov2_vitl14_reg" -> DinoV2 ViT-L/14 with ``num_register_tokens`` registers
+    (``grad_checkpointing``: see DinoV2)."""
     if kind == "conv":
         return PatchEmbed(patch_size, embed_dim)
     if kind in DINOV2_VARIANTS:
         width, depth, heads = DINOV2_VARIANTS[kind]
         return DinoV2(img_size=img_size, patch_size=patch_size, embed_dim=width, depth=depth, num_heads=heads,
-                      num_register_tokens=num_register_tokens)
+                      num_register_tokens=num_register_tokens, grad_checkpointing=grad_checkpointing)
     raise ValueError(f"unknown patch_embed {kind!r}")
