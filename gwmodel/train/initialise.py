@@ -3,9 +3,10 @@
 - ``1``: from an official StreamVGGT / VGGT checkpoint (``--pretrained``, through :func:`gwmodel.load_pretrained`,
   whose report is printed), or from scratch;
 - ``2-world`` / ``2-plan``: from the stage-1 checkpoint (``--init``): every tensor both models have;
-- ``3``: from both stage-2 checkpoints (``--init WORLD --init PLAN``): the backbone (aggregator), camera head,
-  DPT heads, ego MLP and planner from PLAN, the world model from WORLD, and the planner's future stage
-  zero-initialised (it starts as the identity, so stage 3 at step 0 plans exactly like GeoAD).
+- ``3``: from both stage-2 checkpoints (``--init WORLD --init PLAN``): the planner from PLAN, the world model
+  from WORLD, the backbone (aggregator, camera head, DPT heads, ego MLP) from the run ``train.stage3_backbone``
+  names (PLAN by default, chosen by measurement: docs/training.md), and the planner's future stage
+  zero-initialised (it starts as the identity, so with PLAN's backbone stage 3 at step 0 plans exactly like GeoAD).
 
 A tensor whose shape differs between checkpoint and model is an error (another config), never silently skipped.
 """
@@ -22,7 +23,8 @@ from gwdata.errors import GwdataError
 from .checkpoint import MODEL_FILE, load_state, load_tensors, resolve_checkpoint
 
 # parameter-name prefixes of the GeoWorldAD modules (gwmodel.model.geoworldad)
-FROM_PLAN = ("aggregator.", "camera_head.", "depth_head.", "point_head.", "ego_encoder.", "action_model.")
+BACKBONE = ("aggregator.", "camera_head.", "depth_head.", "point_head.", "ego_encoder.")
+FROM_PLAN = ("action_model.",)
 FROM_WORLD = ("world_model.",)
 FUTURE_STAGE = "action_model.future_stage."
 
@@ -62,8 +64,9 @@ def load_init(model: torch.nn.Module, path) -> list:
     return lines
 
 
-def load_stage3(model: torch.nn.Module, world_path, plan_path) -> list:
+def load_stage3(model: torch.nn.Module, world_path, plan_path, backbone_from: str = "plan") -> list:
     """Assemble GeoWorldAD from the 2-world (WORLD) and 2-plan (PLAN) checkpoints; returns report lines.
+    ``backbone_from`` ("plan" or "world"): the run whose backbone, heads and ego MLP are taken.
 
     The future stage keeps the model's own zero initialisation (whatever PLAN holds for it is ignored: GeoAD
     never trained it).
@@ -75,8 +78,12 @@ def load_stage3(model: torch.nn.Module, world_path, plan_path) -> list:
     sd = model.state_dict()
     lines = []
     picked = {}
-    for label, path, prefixes, stage in (("WORLD", world_path, FROM_WORLD, "2-world"),
-                                         ("PLAN", plan_path, FROM_PLAN, "2-plan")):
+    if backbone_from not in ("plan", "world"):
+        raise ValueError(f"backbone_from must be 'plan' or 'world', got {backbone_from!r}")
+    world_prefixes = FROM_WORLD + (BACKBONE if backbone_from == "world" else ())
+    plan_prefixes = FROM_PLAN + (BACKBONE if backbone_from == "plan" else ())
+    for label, path, prefixes, stage in (("WORLD", world_path, world_prefixes, "2-world"),
+                                         ("PLAN", plan_path, plan_prefixes, "2-plan")):
         ck = resolve_checkpoint(path)
         state = load_state(ck)
         if state.get("stage") != stage:

@@ -31,6 +31,7 @@ from gwdata.errors import GwdataError
 from . import checkpoint as ckpt
 from . import distributed as dd
 from .data import PLANNING_STAGES, TrainData, data_lines, resolve_data
+from .freeze import freeze_line, freeze_parameters, resolve_freeze
 from .optim import build_optimizer, stage_lr, stage_steps
 from .run import (LATEST, MetricsLog, check_resume, holds_run, identity, read_run_info, write_run_files)
 
@@ -247,7 +248,7 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
     if state is None:
         if stage == "3" and spec.init:
             from .initialise import load_stage3
-            init_lines = load_stage3(model, spec.init[0], spec.init[1])
+            init_lines = load_stage3(model, spec.init[0], spec.init[1], cfg.train.stage3_backbone)
         elif spec.init:
             from .initialise import load_init
             init_lines = load_init(model, spec.init[0])
@@ -263,6 +264,13 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
         init_lines = [f"resume: from {resume_ck} (step {start} of {total})"]
         if spec.init or spec.pretrained:
             init_lines.append("  --init/--pretrained are ignored on --resume (the weights come from the checkpoint)")
+
+    if state is not None:
+        frozen = bool(state.get("frozen", False))
+    else:
+        init_frozen = [ckpt.load_state(ckpt.resolve_checkpoint(p)).get("frozen", False) for p in spec.init or ()]
+        frozen = resolve_freeze(cfg.train.freeze, spec.pretrained is not None, init_frozen)
+    init_lines.append(freeze_line(frozen, freeze_parameters(model) if frozen else [], model))
 
     # --- the run folder and the stage's data (rank 0 writes, the others wait) --------------------------------
     if info.is_main:
@@ -330,6 +338,7 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
     say(f"optimiser: AdamW lr {peak:g} (warmup {warm} step{'s' if warm != 1 else ''}, cosine to "
         f"{peak * o.min_lr_ratio:g}), weight decay {o.weight_decay:g}, betas {tuple(o.betas)}, grad clip "
         f"{o.grad_clip:g}; {'bf16 autocast' if cuda else 'fp32'} on {info.device.type}"
+        + (" (camera/depth/point heads in fp32)" if cuda and cfg.heads.fp32 else "")
         + (", gradient checkpointing" if cfg.backbone.grad_checkpointing else ""))
     for line in init_lines:
         say(line)
@@ -360,7 +369,7 @@ def _train(spec: TrainSpec, info: dd.DistInfo, echo: Callable) -> int:
             st = {"format": ckpt.STATE_FORMAT, "step": step_done, "stage": stage, "config": to_dict(cfg),
                   "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": rngs,
                   "loader": snap[0] if snap is not None else stream.state_dict(), "world_size": Wd,
-                  "global_batch": G, "bad_streak": bad_streak, "run": ident}
+                  "global_batch": G, "bad_streak": bad_streak, "run": ident, "frozen": frozen}
             ckpt.write_checkpoint(out, step_done, ckpt.model_state(model), st, keep_last)
         dd.barrier(info)
 
