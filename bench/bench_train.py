@@ -190,11 +190,14 @@ def paper_memory(batch_per_gpu: int = 2, gpus: int = 32) -> dict:
       global batch);
     - activations kept for backward: per transformer block and token, measured on one block at the paper width
       (bf16 autocast, one frame's 777 patch + 5 special tokens, memory-efficient attention assumed on the GPU:
-      linear in tokens); x 24 frame + 24 global aggregator blocks + 24 DINOv2 ViT-L blocks of the patch embed,
-      per input frame; plus the DPT depth and point heads per frame (measured in fp32 on one 518x294 frame and
-      halved for bf16), plus the
-      depth head once per future chunk in the world stages. The camera head, world model and planner work on
+      linear in tokens); x 24 frame + 24 global aggregator blocks per input frame; plus the DPT depth and point
+      heads per frame (measured in fp32 on one 518x294 frame: ``heads.fp32`` runs them with autocast off), plus
+      the depth head once per future chunk in the world stages. The camera head, world model and planner work on
       few tokens (S, K*M = 256, R*T_p = 512) and are left out;
+    - the DINOv2 patch embed (24 ViT-L blocks) under the default ``train.freeze`` rule: with ``--pretrained``
+      (the paper's recipe; stages 2 and 3 inherit it) it is frozen, so it keeps no activations, gradients or
+      AdamW moments; from scratch it trains under ``backbone.patch_embed_checkpointing``, keeping each block's
+      bf16 input plus one block's recomputed activations for the whole batch during backward;
     - not counted: the CUDA context and allocator fragmentation (typically 1-3 GiB), temporaries of the forward
       that are freed before backward.
     """
@@ -231,8 +234,12 @@ def paper_memory(batch_per_gpu: int = 2, gpus: int = 32) -> dict:
     feats = [torch.randn(1, 1, hp * wp, 2 * C, requires_grad=True) for _ in range(4)]
     # measured in fp32 and halved: bf16 convolutions on the CPU are far too slow to run at this size, and under
     # CUDA autocast the convolutions' saved inputs are bf16
-    per_head_frame = _saved_bytes(lambda: head(feats, (H, W))) // 2
-    blocks_per_frame = 2 * b.depth + (24 if b.patch_embed == "dinov2_vitl14_reg" else 0)
+    per_head_frame = _saved_bytes(lambda: head(feats, (H, W)))  # fp32: heads.fp32
+    blocks_per_frame = 2 * b.depth
+    vit_blocks = 24 if b.patch_embed == "dinov2_vitl14_reg" else 0
+    frozen = sum(p.numel() for n, p in model.named_parameters()
+                 if n.startswith(("aggregator.patch_embed.", "aggregator.camera_token", "aggregator.register_token")))
+    block_input = tokens * C * 2  # one bf16 block input (what a checkpointed block keeps)
     used = {"1": ("aggregator", "camera_head", "depth_head", "point_head"),
             "2-world": ("aggregator", "camera_head", "depth_head", "point_head", "ego_encoder", "world_model"),
             "2-plan": ("aggregator", "camera_head", "depth_head", "point_head", "ego_encoder", "action_model"),
@@ -241,19 +248,26 @@ def paper_memory(batch_per_gpu: int = 2, gpus: int = 32) -> dict:
     for stage, frames, fut in (("1", 8, 0), ("2-world", 4, 4), ("2-plan", 4, 0), ("3", 4, 4)):
         # every weight (4 B) and DDP bucket slot (4 B) exists; gradients and AdamW moments (12 B) only for the
         # modules the stage trains (the others get no gradient, so AdamW keeps no state for them)
-        static = 8 * n_params + 12 * sum(counts[m] for m in used[stage])
-        act_clip = frames * (blocks_per_frame * per_block + 2 * per_head_frame) + fut * per_head_frame
-        stages[stage] = {"frames": frames, "static_gib": static / GiB,
-                         "activations_gib": batch_per_gpu * act_clip / GiB,
-                         "total_gib": (static + batch_per_gpu * act_clip) / GiB,
-                         # backbone.grad_checkpointing: the 48 aggregator blocks keep only their bf16 input
-                         # (the DINOv2 patch embed's blocks are not checkpointed)
-                         "with_block_checkpointing_gib": (static + batch_per_gpu * (
-                             frames * (2 * b.depth * tokens * C * 2 + (blocks_per_frame - 2 * b.depth) * per_block
-                                       + 2 * per_head_frame) + fut * per_head_frame)) / GiB}
+        trained = sum(counts[m] for m in used[stage])
+        n_frames = batch_per_gpu * frames
+        heads = batch_per_gpu * (frames * 2 * per_head_frame + fut * per_head_frame)
+        blocks = n_frames * blocks_per_frame * per_block
+        # aggregator checkpointing: each block keeps its bf16 input, plus one block recomputed at a time
+        blocks_ckpt = n_frames * (blocks_per_frame * block_input + per_block)
+        # a training DINOv2 under patch_embed_checkpointing: the same rule over its 24 blocks
+        vit_ckpt = n_frames * (vit_blocks * block_input + per_block) if vit_blocks else 0
+        pre_static = 8 * n_params + 12 * (trained - frozen)
+        scratch_static = 8 * n_params + 12 * trained
+        stages[stage] = {"frames": frames, "static_gib": pre_static / GiB, "activations_gib": (blocks + heads) / GiB,
+                         "total_gib": (pre_static + blocks + heads) / GiB,
+                         "with_block_checkpointing_gib": (pre_static + blocks_ckpt + heads) / GiB,
+                         "scratch_total_gib": (scratch_static + blocks + vit_ckpt + heads) / GiB,
+                         "scratch_with_block_checkpointing_gib": (scratch_static + blocks_ckpt + vit_ckpt + heads)
+                         / GiB}
     return {"params": n_params, "params_by_module": counts,
             "per_block_token_bytes": per_block / tokens, "per_block_frame_mib": per_block / 2 ** 20,
             "per_dpt_head_frame_mib": per_head_frame / 2 ** 20, "blocks_per_frame": blocks_per_frame,
+            "frozen_params": frozen,
             "tokens_per_frame": tokens, "batch_per_gpu": batch_per_gpu, "gpus": gpus,
             "global_batch": batch_per_gpu * gpus, "stages": stages}
 
@@ -286,15 +300,18 @@ def report(rows, mem, args) -> str:
                   f"activations saved for backward (bf16 autocast, measured on CPU per component): "
                   f"{mem['per_block_frame_mib']:.1f} MiB per transformer block per frame "
                   f"({mem['per_block_token_bytes']:.0f} B/token, {mem['tokens_per_frame']} tokens), "
-                  f"{mem['blocks_per_frame']} blocks per frame; {mem['per_dpt_head_frame_mib']:.0f} MiB per DPT "
-                  f"head per 518x294 frame",
+                  f"{mem['blocks_per_frame']} aggregator blocks per frame; {mem['per_dpt_head_frame_mib']:.0f} MiB "
+                  f"per DPT head per 518x294 frame (fp32); {mem['frozen_params'] / 1e6:.1f}M parameters frozen "
+                  "with --pretrained",
                   "",
                   f"| stage | frames | weights, grads, AdamW, buckets GiB | activations GiB (batch "
-                  f"{mem['batch_per_gpu']}) | total GiB per GPU | with backbone.grad_checkpointing |",
-                  "|---|---|---|---|---|---|"]
+                  f"{mem['batch_per_gpu']}) | total GiB per GPU | with backbone.grad_checkpointing | from scratch "
+                  "(DINOv2 trains, checkpointed) | from scratch with backbone.grad_checkpointing |",
+                  "|---|---|---|---|---|---|---|---|"]
         for s, v in mem["stages"].items():
             lines.append(f"| {s} | {v['frames']} | {v['static_gib']:.1f} | {v['activations_gib']:.1f} | "
-                         f"{v['total_gib']:.1f} | {v['with_block_checkpointing_gib']:.1f} |")
+                         f"{v['total_gib']:.1f} | {v['with_block_checkpointing_gib']:.1f} | "
+                         f"{v['scratch_total_gib']:.1f} | {v['scratch_with_block_checkpointing_gib']:.1f} |")
     return "\n".join(lines)
 
 
