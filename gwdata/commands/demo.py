@@ -29,15 +29,17 @@ SOURCES = ("openscene", "nuscenes", "paralleldomain", "realdrivesim")
 @dataclass(frozen=True)
 class Profile:
     """How big the demo is. ``size`` is the converted clip size; real data is converted at 518 wide. Stages 1
-    and 2 train at ``lr`` with a short warmup, so that a few dozen steps show the errors falling; stage 3
-    fine-tunes at ``lr_stage3``, lower as in the paper (higher rates undo the stage-2 planner in a few steps)."""
+    and 2 train at ``lr`` after ``warmup_steps`` of linear warm-up (the tiny preset's optimiser: a fresh AdamW's
+    first steps move every weight by about the rate, and the depth/point heads' exp activations turn a 2-step
+    warm-up to 2e-3 into loss spikes; docs/training.md); stage 3 fine-tunes at ``lr_stage3``, lower as in the
+    paper (higher rates undo the stage-2 planner in a few steps)."""
     size: str
     scenes: int
     synth_scale: float
     steps: dict = field(default_factory=dict)
-    lr: float = 2e-3
+    lr: float = 1e-3
     lr_stage3: float = 1e-4
-    warmup_steps: int = 2
+    warmup_steps: int = 10
 
 
 FULL = Profile(size="224x126", scenes=2, synth_scale=0.25,
