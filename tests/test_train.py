@@ -162,6 +162,31 @@ def test_stage3_from_both_stage2_runs_plans_like_geoad_at_step0(stage2, tiny_mix
     assert {"loss/wm", "loss/traj", "loss/score", "loss/depth"} <= set(recs[-1])
 
 
+def test_stage3_backbone_from_either_stage2_run(stage2):
+    """train.stage3_backbone: the aggregator, heads and ego MLP come from the named run; the planner always
+    from 2-plan and the world model from 2-world."""
+    import gwmodel
+    from gwmodel.train.initialise import load_stage3
+
+    world_run, plan_run = stage2["2-world"][0], stage2["2-plan"][0]
+    w = ckpt.load_tensors(ckpt.resolve_checkpoint(world_run))
+    p = ckpt.load_tensors(ckpt.resolve_checkpoint(plan_run))
+    _, cfg = ckpt.load_model_from(plan_run)
+    agg = [k for k in w if k.startswith("aggregator.") and not torch.equal(w[k], p[k])]
+    assert agg  # the two runs' backbones differ, so the source is visible
+    for side, src in (("plan", p), ("world", w)):
+        model = gwmodel.build_model(cfg)
+        load_stage3(model, world_run, plan_run, side)
+        sd = model.state_dict()
+        for k in agg + [k for k in sd if k.startswith(("depth_head.", "ego_encoder."))]:
+            assert torch.equal(sd[k], src[k]), (side, k)
+        for k in sd:
+            if k.startswith("world_model."):
+                assert torch.equal(sd[k], w[k]), k
+            elif k.startswith("action_model.") and not k.startswith("action_model.future_stage."):
+                assert torch.equal(sd[k], p[k]), k
+
+
 def test_longer_run_learns_and_resume_is_bit_exact(tiny_mix, tmp_path):
     """One 30-step GeoAD run: depth_l1 and traj_l1 fall by >= 30 %. The same run stopped by SIGINT at a seeded
     random step, resumed, and stopped again 3 steps later, logs bit-identical losses on the same clips."""
