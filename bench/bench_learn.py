@@ -215,6 +215,8 @@ def results(out: Path) -> dict:
     r = {"eval": ev, "references": refs}
     s1 = _get(ev, "1", "all")
     s2w, s2p, s3 = _get(ev, "2-world", "all"), _get(ev, "2-plan", "all"), _get(ev, "3", "all")
+    # stage 3 is evaluated on held-out OpenScene (the planner's data): compare 2-world on the same source
+    s2w_os = _get(ev, "2-world", "sources", "openscene")
     vd = lambda s, m: _get(s, "video_depth", m, "scale", "abs_rel")  # noqa: E731
     fd = lambda s, m, h: _get(s, "future_depth", m, h, "abs_rel")  # noqa: E731
     pl = lambda s, m, k: _get(s, "planning", m, k)  # noqa: E731
@@ -239,8 +241,8 @@ def results(out: Path) -> dict:
          fd(s2w, "scene_blind_rows", "2s"), "scene-blind row median"),
         ("stage 3 planning L2 avg (m)", False, pl(s3, "model", "l2_avg"), pl(s2p, "model", "l2_avg"),
          "2-plan (within 5 %)"),
-        ("stage 3 future depth Abs Rel at 0.5 s", False, fd(s3, "model", "0.5s"), fd(s2w, "model", "0.5s"),
-         "2-world (within 5 %)"),
+        ("stage 3 future depth Abs Rel at 0.5 s (held-out OpenScene)", False, fd(s3, "model", "0.5s"),
+         fd(s2w_os, "model", "0.5s"), "2-world (within 5 %)"),
     ]
     table = []
     for name, req, m, ref, rname in rows:
