@@ -16,6 +16,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import click
 
@@ -31,21 +32,24 @@ class Profile:
     """How big the demo is. ``size`` is the converted clip size; real data is converted at 518 wide. Stages 1
     and 2 train at ``lr`` after ``warmup_steps`` of linear warm-up (the tiny preset's optimiser: a fresh AdamW's
     first steps move every weight by about the rate, and the depth/point heads' exp activations turn a 2-step
-    warm-up to 2e-3 into loss spikes; docs/training.md); stage 3 fine-tunes at ``lr_stage3``, lower as in the
-    paper (higher rates undo the stage-2 planner in a few steps)."""
+    warm-up to 2e-3 into loss spikes; docs/training.md); stage 2 at ``lr_stage2`` (None: ``lr``); stage 3
+    fine-tunes at ``lr_stage3``, lower as in the paper (higher rates undo the stage-2 planner in a few steps)."""
     size: str
     scenes: int
     synth_scale: float
     steps: dict = field(default_factory=dict)
     lr: float = 1e-3
+    lr_stage2: Optional[float] = None
     lr_stage3: float = 1e-4
     warmup_steps: int = 10
 
 
 FULL = Profile(size="224x126", scenes=2, synth_scale=0.25,
                steps={"1": 30, "2-world": 24, "2-plan": 30, "3": 16})
+# measured at these clips (docs/training.md): with 10 warm-up steps stage 1's first full-rate step (11 of 24) threw
+# its depth into a blow-up; with 5, stage 2's fresh optimiser at 1e-3 did (step 7), and at 5e-4 it does not
 QUICK = Profile(size="112x56", scenes=1, synth_scale=0.125,
-                steps={"1": 24, "2-world": 16, "2-plan": 16, "3": 8})
+                steps={"1": 24, "2-world": 16, "2-plan": 16, "3": 8}, warmup_steps=5, lr_stage2=5e-4)
 
 
 @dataclass
@@ -84,7 +88,9 @@ def plan_steps(out: Path, profile: Profile, workers: int) -> list:
     steps.append(Step("validate", ["validate", mix, "--report", out / "validate", "--workers", workers],
                       "validate the converted geometry"))
     train = ["train", "--config", "tiny", "--workers", 0, "--seed", 0]
-    fast = ["--lr", profile.lr, "--set", f"optim.warmup_steps={profile.warmup_steps}"]
+    warm = ["--set", f"optim.warmup_steps={profile.warmup_steps}"]
+    fast = ["--lr", profile.lr, *warm]
+    fast2 = ["--lr", profile.lr if profile.lr_stage2 is None else profile.lr_stage2, *warm]
     stage_runs = {"1": runs / "stage1", "2-world": runs / "stage2-world", "2-plan": runs / "stage2-plan",
                   "3": runs / "stage3"}
     steps.append(Step("train-1", [*train, "--stage", "1", "--data", mix, "--out", stage_runs["1"],
@@ -92,11 +98,11 @@ def plan_steps(out: Path, profile: Profile, workers: int) -> list:
                       stage_runs["1"]))
     steps.append(Step("train-2-world", [*train, "--stage", "2-world", "--data", data / "openscene",
                                         "--init", stage_runs["1"], "--out", stage_runs["2-world"],
-                                        "--steps", profile.steps["2-world"], *fast],
+                                        "--steps", profile.steps["2-world"], *fast2],
                       "stage 2: the geometry world model on OpenScene", stage_runs["2-world"]))
     steps.append(Step("train-2-plan", [*train, "--stage", "2-plan", "--data", data / "openscene", "--cameras",
                                        "CAM_F0", "--init", stage_runs["1"], "--out", stage_runs["2-plan"],
-                                       "--steps", profile.steps["2-plan"], *fast],
+                                       "--steps", profile.steps["2-plan"], *fast2],
                       "stage 2: GeoAD, the present-geometry planner, on OpenScene clips with trajectories",
                       stage_runs["2-plan"]))
     steps.append(Step("train-3", [*train, "--stage", "3", "--data", data / "openscene", "--cameras", "CAM_F0",
