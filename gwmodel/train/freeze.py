@@ -38,8 +38,8 @@ def freeze_parameters(model: torch.nn.Module) -> List[str]:
 def freeze_line(frozen: bool, names: List[str], model: torch.nn.Module) -> str:
     """One plan line saying what the run freezes and why it may change."""
     if not frozen:
-        return "freeze: nothing (random or run weights; train.freeze=true freezes the patch embed and camera/register " \
-               "tokens)"
+        return "freeze: nothing (weights not from an official checkpoint, or train.freeze=false; train.freeze=true " \
+               "freezes the patch embed and camera/register tokens)"
     n = sum(p.numel() for name, p in model.named_parameters() if name in set(names))
     return (f"freeze: patch embed and camera/register tokens ({len(names)} tensors, {n / 1e6:.2f}M parameters; "
             "train.freeze=false trains them)")
