@@ -128,8 +128,7 @@ def main():
 
     if not torch.cuda.is_available():
         raise SystemExit("gpu_check: no CUDA device (this check needs one)")
-    sys.path.insert(0, str(ROOT / "bench"))
-    from bench_train import paper_memory
+    from bench.bench_train import paper_memory
 
     computed = paper_memory()["stages"]["1"]
     rows = []
