@@ -48,7 +48,8 @@ QUERY_HALF_SIZE_M = 100.0  # NAVSIM's metric cache: map_radius = 100
 
 
 class NuplanMaps:
-    """The maps root: its version JSON, read once (in the parent; workers get the parsed dict)."""
+    """The maps root and its version JSON, parsed on construction: once in the parent, to refuse a bad root before
+    any scene runs, and once per log in the worker that loads it (a small file; workers get only the path)."""
 
     def __init__(self, root):
         self.root = Path(root)
