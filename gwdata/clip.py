@@ -490,8 +490,8 @@ def decode_clip(members: dict, fields=None, frames=None, cache=None) -> dict:
 def undecodable_member(members: dict):
     """The name of the first of a clip's raw members that does not decode on its own (None when each does):
     names the damaged member after :func:`decode_clip` failed."""
-    decoders = (("meta.json", json.loads), ("geom.npz", decode_npz), (".depth.png", decode_depth_png),
-                (".jpg", decode_jpeg))
+    decoders = (("meta.json", json.loads), ("geom.npz", decode_npz), (MAP_MEMBER, decode_npz),
+                (".depth.png", decode_depth_png), (".jpg", decode_jpeg))
     for suffix, fn in decoders:
         for name, data in members.items():
             if name.endswith(suffix):

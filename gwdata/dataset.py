@@ -103,7 +103,7 @@ class ClipDataset:
     def _checked(self, path: str, i: int, name: str, offset: int, size: int, crc: int) -> bytes:
         data = self._reader.read(path, offset, size)
         if zlib.crc32(data) != crc:
-            raise self._corrupt(i, name, "fails its CRC32 check (the shard is corrupt)")
+            raise self.corrupt_error(i, name, "fails its CRC32 check (the shard is corrupt)")
         return data
 
     def tar_member(self, i: int, name: str, position=None) -> tuple:
@@ -126,7 +126,7 @@ class ClipDataset:
             position = i - first
         return f"{seg}.{clip_member(position, name)}", None
 
-    def _corrupt(self, i: int, name, reason: str) -> CorruptClip:
+    def corrupt_error(self, i: int, name, reason: str) -> CorruptClip:
         """The one-line error for clip ``i`` whose member ``name`` (clip-local; None: not located) is damaged."""
         path = self._shard_paths[self._shard_codes[i]]
         if name is None:
@@ -163,7 +163,7 @@ class ClipDataset:
         try:
             return clipfmt.decode_clip(members, fields=self.fields, frames=self.frames, cache=cache)
         except (ValueError, KeyError, OSError, zipfile.BadZipFile, cv2.error) as e:
-            raise self._corrupt(i, clipfmt.undecodable_member(members),
+            raise self.corrupt_error(i, clipfmt.undecodable_member(members),
                                 f"cannot be decoded ({type(e).__name__}: {' '.join(str(e).split())})") from None
 
     def __getitem__(self, i: int) -> dict:

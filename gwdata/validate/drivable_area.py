@@ -45,4 +45,4 @@ def check_clip(clip: dict, th, checks: dict) -> None:
     off = np.flatnonzero(~inside)
     where = ", ".join("current" if i == 0 else f"{0.5 * i:g} s" for i in off[:4])
     chk.add(key, status, share, f"{share:.0%} of {len(poses)} ego footprints (current and expert trajectory) lie "
-                                f"inside the stored drivable area; outside at {where}")
+                                f"inside the stored drivable area" + (f"; outside at {where}" if off.size else ""))

@@ -123,14 +123,15 @@ def choose(sources: list, per_source: int = 4, keys=(), only_sources=()) -> list
 def read_view_clip(source: ViewSource, i: int) -> ViewClip:
     """Clip ``i`` of ``source``: geometry decoded, JPEG bytes kept as stored, depth PNGs decoded to uint16 once.
 
-    Every member read is CRC-checked by the dataset; a member that does not decode raises one line naming the
-    shard and the clip."""
+    Every member read is CRC-checked by the dataset; a member that does not decode raises the dataset's one-line
+    CorruptClip naming the shard, the clip and the tar member."""
     ds = source.dataset
     members = ds.read_members(i)
     try:
         clip = clipfmt.decode_clip(members, fields=GEOMETRY_FIELDS)
     except (ValueError, KeyError, OSError) as e:
-        raise GwdataError(f"clip {ds.keys[i]} cannot be decoded ({type(e).__name__}: {e})", source.path) from None
+        raise ds.corrupt_error(i, clipfmt.undecodable_member(members),
+                               f"cannot be decoded ({type(e).__name__}: {' '.join(str(e).split())})") from None
     F = len(clip["meta"]["frame_tokens"])
     jpegs, depth_raw = {}, {}
     for t in range(F):
