@@ -290,6 +290,23 @@ def load_mix(path, verify: bool = False) -> Mix:
     return mix
 
 
+def mix_source_paths(path):
+    """``[(source name, verified source manifest path)]`` when ``path`` is a mix manifest (told by its
+    ``schema_version``), None for anything else (a dataset folder or manifest.json, unreadable or other JSON), so
+    that commands taking "a dataset folder or a mix manifest" tell them apart one way."""
+    p = Path(path)
+    if not p.is_file():
+        return None
+    try:
+        doc = json.loads(p.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    if not (isinstance(doc, dict) and doc.get("schema_version") == MIX_SCHEMA):
+        return None
+    mix = load_mix(p)
+    return [(n, Path(q)) for n, q in zip(mix.names, mix.verify_sources())]
+
+
 def schedule(mix_path, epoch: int, start: int, stop: int):
     """Global epoch positions ``[start, stop)`` -> (source position in the mix manifest, clip index) int64 arrays.
 

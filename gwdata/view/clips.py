@@ -7,7 +7,6 @@ scene only); ``keys`` picks clips by key instead and ``sources`` keeps only the 
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -68,19 +67,14 @@ def view_name(path) -> str:
 def resolve_sources(path) -> list:
     """PATH -> [ViewSource] (datasets opened, nothing chosen yet); a missing or unreadable PATH raises one line."""
     from .. import open_dataset
-    from ..mix import MIX_SCHEMA, load_mix
+    from ..mix import mix_source_paths
 
     p = Path(path)
     if not p.exists():
         raise GwdataError("no such dataset folder or mix manifest", p)
-    if p.is_file() and p.name != "manifest.json":
-        try:
-            doc = json.loads(p.read_text())
-        except (OSError, ValueError, UnicodeDecodeError):
-            doc = None
-        if isinstance(doc, dict) and doc.get("schema_version") == MIX_SCHEMA:
-            mix = load_mix(p)
-            return [ViewSource(n, Path(q), open_dataset(q)) for n, q in zip(mix.names, mix.verify_sources())]
+    mixed = mix_source_paths(p)
+    if mixed is not None:
+        return [ViewSource(n, q, open_dataset(q)) for n, q in mixed]
     ds = open_dataset(p)
     return [ViewSource(str(ds.manifest.get("source", p.name)), p, ds)]
 

@@ -18,7 +18,6 @@ the first pass's depth reference its intact ground-truth depth).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,19 +62,14 @@ class Source:
 def resolve_sources(data) -> list:
     """``--data`` (a mix manifest, or a dataset folder / manifest.json) -> [Source] with no clips chosen yet."""
     from gwdata import open_dataset
-    from gwdata.mix import MIX_SCHEMA, load_mix
+    from gwdata.mix import mix_source_paths
 
     p = Path(data)
     if not p.exists():
         raise GwdataError("no such dataset folder or mix manifest", p)
-    if p.is_file():
-        try:
-            doc = json.loads(p.read_text())
-        except (OSError, ValueError, UnicodeDecodeError):
-            doc = None
-        if isinstance(doc, dict) and doc.get("schema_version") == MIX_SCHEMA:
-            mix = load_mix(p)
-            return [Source(n, Path(q)) for n, q in zip(mix.names, mix.verify_sources())]
+    mixed = mix_source_paths(p)
+    if mixed is not None:
+        return [Source(n, q) for n, q in mixed]
     ds = open_dataset(p, fields=["meta"])
     return [Source(str(ds.manifest.get("source", p.name)), p)]
 
