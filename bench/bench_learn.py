@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 SOURCES = ("openscene", "nuscenes")
 # (steps per stage, training scenes per source, held-out scenes per source)
 PROFILES = {
-    "full": dict(steps={"1": 100, "2-world": 40, "2-plan": 60, "3": 16}, scenes=3, heldout=2),
+    "full": dict(steps={"1": 100, "2-world": 40, "2-plan": 200, "3": 16}, scenes=3, heldout=2),
     "quick": dict(steps={"1": 24, "2-world": 12, "2-plan": 16, "3": 6}, scenes=1, heldout=1),
 }
 STAGE_RUN = {"1": "stage1", "2-world": "stage2-world", "2-plan": "stage2-plan", "3": "stage3"}
