@@ -104,7 +104,9 @@ class WorldConfig:
 class ActionConfig:
     """Planner: ``num_proposals`` R x ``num_waypoints`` T_p trajectory queries of ``width`` d, one present stage
     per selected backbone layer, plus one zero-initialised future stage when the world model is enabled.
-    ``ego_tokens``/``ego_hidden`` size the shared ego-status MLP."""
+    ``ego_tokens``/``ego_hidden`` size the shared ego-status MLP. ``score_reads_trajectory``: the scorer adds a
+    linear embedding of each final proposal's own waypoints (detached, in the heads' geometry unit) to its pooled
+    features (false: pooled features only, as the paper writes it; docs/training.md, "The scorer")."""
 
     enabled: bool = True
     num_proposals: int = 64
@@ -114,6 +116,7 @@ class ActionConfig:
     mlp_ratio: float = 4.0
     ego_tokens: int = 1
     ego_hidden: int = 256
+    score_reads_trajectory: bool = True
 
 
 
@@ -149,7 +152,8 @@ class LossConfig:
 
 @dataclass
 class OptimConfig:
-    """AdamW with warmup + cosine decay. ``lr`` None = the stage's default."""
+    """AdamW with warmup + cosine decay. ``lr`` None = the stage's default. ``score_lr_scale``: the proposal
+    scorer's parameters train at that multiple of the schedule's rate (docs/training.md, "The scorer")."""
 
     lr: Optional[float] = None
     lr_stage1: float = 1e-4
@@ -160,6 +164,7 @@ class OptimConfig:
     warmup_steps: int = 1000
     min_lr_ratio: float = 0.01
     grad_clip: float = 1.0
+    score_lr_scale: float = 10.0
 
 
 @dataclass
@@ -281,6 +286,8 @@ class GeoWorldADConfig:
                                                                         f"[0, 1), got {o.betas}")
         _require(o.weight_decay >= 0 and o.warmup_steps >= 0 and 0 <= o.min_lr_ratio <= 1 and o.grad_clip >= 0,
                  "optim.weight_decay, warmup_steps, grad_clip must be >= 0 and min_lr_ratio in [0, 1]")
+        _require(math.isfinite(o.score_lr_scale) and o.score_lr_scale > 0,
+                 f"optim.score_lr_scale must be > 0, got {o.score_lr_scale}")
         t = self.train
         for name in ("steps_stage1", "steps_world", "steps_plan", "steps_stage3"):
             _require(getattr(t, name) >= 0, f"train.{name} must be >= 0")

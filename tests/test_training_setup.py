@@ -27,9 +27,10 @@ PINNED = {
     "loss.grad_scales": 1, "loss.min_valid_pixels": 100, "loss.traj_decay": 0.5, "loss.traj_xy_scale": 1.0,
     "backbone.scale_normalize": False, "backbone.grad_checkpointing": False,
     "backbone.patch_embed_checkpointing": True, "heads.geometry_scale": 0.1, "heads.fp32": True,
-    "train.freeze": None, "train.stage3_backbone": "plan",
+    "train.freeze": None, "train.stage3_backbone": "plan", "action.score_reads_trajectory": True,
     "optim.lr_stage1": 1e-4, "optim.lr_stage2": 1e-4, "optim.lr_stage3": 1e-5, "optim.weight_decay": 0.05,
     "optim.betas": [0.9, 0.999], "optim.warmup_steps": 1000, "optim.min_lr_ratio": 0.01, "optim.grad_clip": 1.0,
+    "optim.score_lr_scale": 10.0,
 }
 # what the tiny preset changes for CPU runs (everything else in PINNED it shares with the paper)
 TINY = {"optim.lr_stage1": 1e-3, "optim.lr_stage2": 1e-3, "optim.lr_stage3": 3e-4, "optim.weight_decay": 0.0,
@@ -77,6 +78,53 @@ def test_trajectory_loss_is_metres_and_radians_whatever_the_geometry_scale():
         assert float(L.trajectory_loss([prop], gt, valid, cfg)) == pytest.approx((1 + 2 + 0.3) / 3, abs=1e-6)
     cfg = apply_overrides(gwmodel.preset("tiny"), ["loss.traj_xy_scale=0.1"])  # the former decametre units
     assert float(L.trajectory_loss([prop], gt, valid, cfg)) == pytest.approx((0.1 + 0.2 + 0.3) / 3, abs=1e-6)
+
+
+def test_scorer_reads_each_proposals_own_waypoints():
+    """The same pooled features with other waypoints score otherwise (the scorer judges geometry, not the query
+    slot); with the switch off the scorer sees features only; the embedding is detached from the proposals."""
+    from gwmodel.model.action_model import ActionModel
+
+    torch.manual_seed(0)
+    on = ActionModel(geo_dim=8, dim=16, num_proposals=3, num_waypoints=2, num_heads=2, num_stages=1,
+                     future_stage=False, xy_unit=10.0, score_reads_trajectory=True)
+    off = ActionModel(geo_dim=8, dim=16, num_proposals=3, num_waypoints=2, num_heads=2, num_stages=1,
+                      future_stage=False, xy_unit=10.0, score_reads_trajectory=False)
+    assert off.score_traj is None
+    geo, ego = [torch.randn(1, 5, 8)], torch.randn(1, 1, 16)
+    out = on(geo, ego)
+    # scores = score_head(pooled + W traj): recompute with the waypoints zeroed and the bias only
+    with torch.no_grad():
+        on.score_traj.weight.zero_()
+        same_features = on(geo, ego)["scores"]
+    assert not torch.allclose(out["scores"], same_features)
+    torch.manual_seed(1)
+    on.score_traj.weight.data.normal_()
+    out = on(geo, ego)
+    out["scores"].sum().backward()
+    assert on.score_traj.weight.grad is not None and on.score_traj.weight.grad.abs().sum() > 0
+    # no score gradient reaches the decoder through the waypoints: only through the pooled query features
+    dec_grad = on.decoder.fc2.weight.grad
+    assert dec_grad is None or float(dec_grad.abs().sum()) == 0.0
+
+
+def test_scorer_trains_at_its_own_rate():
+    from gwmodel.train.optim import build_optimizer
+
+    for scale in (10.0, 1.0):
+        cfg = apply_overrides(gwmodel.preset("tiny"), [f"optim.score_lr_scale={scale}"])
+        model = gwmodel.build_model(cfg)
+        opt, sched = build_optimizer(model, cfg, "2-plan")
+        scorer = {id(p) for n, p in model.named_parameters() if "score_" in n}
+        assert len(scorer) == 6  # score_head fc1/fc2 and score_traj, weights and biases
+        for _ in range(12):
+            sched.step()
+        for g in opt.param_groups:
+            mine = {id(p) for p in g["params"]} & scorer
+            if mine:
+                assert mine == scorer or scale == 1.0
+                assert g["lr"] == pytest.approx(sched.lr * (scale if mine == {id(p) for p in g["params"]} else 1))
+        assert sum(len(g["params"]) for g in opt.param_groups) == sum(1 for p in model.parameters())
 
 
 def test_freeze_rule():

@@ -8,7 +8,9 @@ future stage starts at exactly zero, so at initialisation GeoWorldAD plans exact
 After every stage one shared MLP decodes each query into (x, y, theta) in the current ego frame (FLU, metres,
 NAVSIM convention), theta = pi * tanh(.); x and y come out in the heads' geometry unit (heads.geometry_scale)
 and are returned in metres. The scorer mean-pools each final proposal over its waypoints and maps it
-to one logit.
+to one logit; with ``score_reads_trajectory`` it first adds a linear embedding of that proposal's own decoded
+waypoints (detached, in the decoder's output unit), so that it can judge a proposal by its geometry rather than
+by which query slot it came from (docs/training.md, "The scorer").
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from .layers import Mlp, QueryBlock
 
 class ActionModel(nn.Module):
     def __init__(self, geo_dim: int, dim: int, num_proposals: int = 64, num_waypoints: int = 8, num_heads: int = 16,
-                 mlp_ratio: float = 4.0, num_stages: int = 4, future_stage: bool = True, xy_unit: float = 1.0):
+                 mlp_ratio: float = 4.0, num_stages: int = 4, future_stage: bool = True, xy_unit: float = 1.0,
+                 score_reads_trajectory: bool = False):
         super().__init__()
         self.xy_unit = xy_unit  # metres per decoder output unit (1 / heads.geometry_scale)
         self.R, self.T, self.dim = num_proposals, num_waypoints, dim
@@ -37,6 +40,7 @@ class ActionModel(nn.Module):
         self.future_stage = QueryBlock(dim, dim, num_heads, mlp_ratio, zero_init=True) if future_stage else None
         self.decoder = Mlp(dim, dim, 3)
         self.score_head = Mlp(dim, dim, 1)
+        self.score_traj = nn.Linear(num_waypoints * 3, dim) if score_reads_trajectory else None
 
     def decode(self, q: Tensor) -> Tensor:
         """(B, R*T_p, d) -> (B, R, T_p, 3) as (x, y, theta): metres, theta in (-pi, pi)."""
@@ -60,4 +64,9 @@ class ActionModel(nn.Module):
             q = self.future_stage(q, q_fut.reshape(B, -1, q_fut.shape[-1]))
             trajs.append(self.decode(q))
         pooled = q.reshape(B, self.R, self.T, self.dim).mean(dim=2)
+        if self.score_traj is not None:
+            # detached: the score loss must not move the proposals toward what the scorer likes
+            t = trajs[-1].detach()
+            t = torch.cat([t[..., :2] / self.xy_unit, t[..., 2:]], dim=-1)
+            pooled = pooled + self.score_traj(t.reshape(B, self.R, -1).to(pooled.dtype))
         return {"trajectories": trajs, "scores": self.score_head(pooled).squeeze(-1)}

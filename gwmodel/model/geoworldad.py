@@ -76,7 +76,8 @@ class GeoWorldAD(nn.Module):
         self.action_model = ActionModel(2 * C, a.width, a.num_proposals, a.num_waypoints, a.num_heads, a.mlp_ratio,
                                         num_stages=len(self.layer_idx),
                                         future_stage=w.enabled,
-                                        xy_unit=1.0 / h.geometry_scale) if a.enabled else None
+                                        xy_unit=1.0 / h.geometry_scale,
+                                        score_reads_trajectory=a.score_reads_trajectory) if a.enabled else None
 
     # ------------------------------------------------------------------------------------------------------------
     @staticmethod

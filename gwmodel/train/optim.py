@@ -61,8 +61,8 @@ class WarmupCosine:
 
     def _apply(self) -> None:
         lr = self.lr_at(self.last_step)
-        for g in self.optimizer.param_groups:
-            g["lr"] = lr
+        for g in self.optimizer.param_groups:  # lr_scale: the scorer's group (optim.score_lr_scale)
+            g["lr"] = lr * g.get("lr_scale", 1.0)
 
     @property
     def lr(self) -> float:
@@ -99,11 +99,13 @@ def build_optimizer(model: torch.nn.Module, cfg: GeoWorldADConfig, stage: str):
     """
     o = cfg.optim
     decayed = _decayed(model)
-    decay, plain = [], []
+    scorer = {id(p) for n, p in model.named_parameters() if ".score_" in n or n.startswith("score_")}
+    decay, plain, score = [], [], []
     for p in model.parameters():
         if p.requires_grad:
-            (decay if id(p) in decayed else plain).append(p)
-    groups = [{"params": decay, "weight_decay": float(o.weight_decay)}, {"params": plain, "weight_decay": 0.0}]
+            (score if id(p) in scorer and o.score_lr_scale != 1.0 else decay if id(p) in decayed else plain).append(p)
+    groups = [{"params": decay, "weight_decay": float(o.weight_decay)}, {"params": plain, "weight_decay": 0.0},
+              {"params": score, "weight_decay": 0.0, "lr_scale": float(o.score_lr_scale)}]
     peak = stage_lr(cfg, stage)
     opt = torch.optim.AdamW([g for g in groups if g["params"]], lr=peak, betas=tuple(o.betas))
     sched = WarmupCosine(opt, peak, stage_steps(cfg, stage), o.warmup_steps, o.min_lr_ratio)
