@@ -51,7 +51,7 @@ class Profile:
 
 
 FULL = Profile(size="224x126", scenes=2, synth_scale=0.25,
-               steps={"1": 30, "2-world": 24, "2-plan": 30, "3": 16}, source_scale={"paralleldomain": 0.5})
+               steps={"1": 30, "2-world": 40, "2-plan": 30, "3": 16}, source_scale={"paralleldomain": 0.5})
 # measured at these clips (docs/training.md): with 10 warm-up steps stage 1's first full-rate step (11 of 24) threw
 # its depth into a blow-up; with 5, stage 2's fresh optimiser at 1e-3 did (step 7), and at 5e-4 it does not
 QUICK = Profile(size="112x56", scenes=1, synth_scale=0.125,
