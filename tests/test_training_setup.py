@@ -109,22 +109,27 @@ def test_scorer_reads_each_proposals_own_waypoints():
 
 
 def test_scorer_trains_at_its_own_rate():
-    from gwmodel.train.optim import build_optimizer
+    from gwmodel.train.optim import _decayed, build_optimizer
 
     for scale in (10.0, 1.0):
-        cfg = apply_overrides(gwmodel.preset("tiny"), [f"optim.score_lr_scale={scale}"])
+        cfg = apply_overrides(gwmodel.preset("tiny"), [f"optim.score_lr_scale={scale}", "optim.weight_decay=0.05"])
         model = gwmodel.build_model(cfg)
         opt, sched = build_optimizer(model, cfg, "2-plan")
-        scorer = {id(p) for n, p in model.named_parameters() if "score_" in n}
-        assert len(scorer) == 6  # score_head fc1/fc2 and score_traj, weights and biases
+        names = {id(p): n for n, p in model.named_parameters()}
+        decayed = _decayed(model)
         for _ in range(12):
             sched.step()
+        seen = 0
         for g in opt.param_groups:
-            mine = {id(p) for p in g["params"]} & scorer
-            if mine:
-                assert mine == scorer or scale == 1.0
-                assert g["lr"] == pytest.approx(sched.lr * (scale if mine == {id(p) for p in g["params"]} else 1))
-        assert sum(len(g["params"]) for g in opt.param_groups) == sum(1 for p in model.parameters())
+            for p in g["params"]:
+                n = names[id(p)]
+                scorer = "score_" in n
+                assert g["lr"] == pytest.approx(sched.lr * (scale if scorer else 1.0)), n
+                # weight decay as everywhere else: linear weights only
+                assert g["weight_decay"] == (0.05 if id(p) in decayed else 0.0), n
+                seen += 1
+        assert seen == sum(1 for p in model.parameters())
+        assert len(opt.param_groups) == (4 if scale != 1.0 else 2)
 
 
 def test_freeze_rule():

@@ -95,18 +95,23 @@ def _decayed(model: torch.nn.Module) -> set:
 def build_optimizer(model: torch.nn.Module, cfg: GeoWorldADConfig, stage: str):
     """(AdamW, WarmupCosine) for ``model``'s trainable parameters at ``stage``'s peak rate.
 
-    Two groups: linear/conv weights with ``optim.weight_decay``, the rest (biases, norms, tokens) without.
+    Linear/conv weights with ``optim.weight_decay``, the rest (biases, norms, tokens) without; the proposal
+    scorer's parameters in groups of their own at ``optim.score_lr_scale`` x the rate (their ``lr_scale``).
     """
     o = cfg.optim
     decayed = _decayed(model)
+    scale = float(o.score_lr_scale)
     scorer = {id(p) for n, p in model.named_parameters() if ".score_" in n or n.startswith("score_")}
-    decay, plain, score = [], [], []
+    groups = {}
     for p in model.parameters():
         if p.requires_grad:
-            (score if id(p) in scorer and o.score_lr_scale != 1.0 else decay if id(p) in decayed else plain).append(p)
-    groups = [{"params": decay, "weight_decay": float(o.weight_decay)}, {"params": plain, "weight_decay": 0.0},
-              {"params": score, "weight_decay": 0.0, "lr_scale": float(o.score_lr_scale)}]
+            key = (id(p) in decayed, scale != 1.0 and id(p) in scorer)
+            groups.setdefault(key, []).append(p)
+    # the plain model's two groups come first, in the order older run folders saved their optimiser state
+    order = [(True, False), (False, False), (True, True), (False, True)]
+    groups = [{"params": groups[k], "weight_decay": float(o.weight_decay) if k[0] else 0.0,
+               **({"lr_scale": scale} if k[1] else {})} for k in order if groups.get(k)]
     peak = stage_lr(cfg, stage)
-    opt = torch.optim.AdamW([g for g in groups if g["params"]], lr=peak, betas=tuple(o.betas))
+    opt = torch.optim.AdamW(groups, lr=peak, betas=tuple(o.betas))
     sched = WarmupCosine(opt, peak, stage_steps(cfg, stage), o.warmup_steps, o.min_lr_ratio)
     return opt, sched
