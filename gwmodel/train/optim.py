@@ -61,7 +61,7 @@ class WarmupCosine:
 
     def _apply(self) -> None:
         lr = self.lr_at(self.last_step)
-        for g in self.optimizer.param_groups:  # lr_scale: the scorer's group (optim.score_lr_scale)
+        for g in self.optimizer.param_groups:  # lr_scale: the scorer's groups (optim.score_lr_scale)
             g["lr"] = lr * g.get("lr_scale", 1.0)
 
     @property
@@ -96,7 +96,8 @@ def build_optimizer(model: torch.nn.Module, cfg: GeoWorldADConfig, stage: str):
     """(AdamW, WarmupCosine) for ``model``'s trainable parameters at ``stage``'s peak rate.
 
     Linear/conv weights with ``optim.weight_decay``, the rest (biases, norms, tokens) without; the proposal
-    scorer's parameters in groups of their own at ``optim.score_lr_scale`` x the rate (their ``lr_scale``).
+    scorer's parameters (the planner's ``score_*`` modules) in groups of their own at ``optim.score_lr_scale`` x
+    the rate (their ``lr_scale``).
     """
     o = cfg.optim
     decayed = _decayed(model)
@@ -107,7 +108,7 @@ def build_optimizer(model: torch.nn.Module, cfg: GeoWorldADConfig, stage: str):
         if p.requires_grad:
             key = (id(p) in decayed, scale != 1.0 and id(p) in scorer)
             groups.setdefault(key, []).append(p)
-    # the plain model's two groups come first, in the order older run folders saved their optimiser state
+    # with the scale at 1 the groups are the plain two, in their former order
     order = [(True, False), (False, False), (True, True), (False, True)]
     groups = [{"params": groups[k], "weight_decay": float(o.weight_decay) if k[0] else 0.0,
                **({"lr_scale": scale} if k[1] else {})} for k in order if groups.get(k)]
