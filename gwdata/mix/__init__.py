@@ -46,7 +46,7 @@ from .build import FORMAT_KEYS, SOFT_FORMAT_KEYS, build_mix, check_formats, writ
 from .collation import collate
 from .errors import MixError
 from .loader import STATE_SCHEMA, MixLoader
-from .manifest import MIX_SCHEMA, Mix, load_mix, mix_source_paths, schedule
+from .manifest import MIX_SCHEMA, Mix, load_mix, mix_source_paths, named_sources, schedule
 from .permutation import FEISTEL_ROUNDS, permute
 from .ratio import MAX_PERIOD, build_period, integer_ratio, parse_ratio
 

@@ -307,6 +307,21 @@ def mix_source_paths(path):
     return [(n, Path(q)) for n, q in zip(mix.names, mix.verify_sources())]
 
 
+def named_sources(path) -> list:
+    """A command's "dataset folder or mix manifest" argument -> ``[(source name, path)]``: the mix's verified
+    sources, or the one dataset named by its manifest's ``source`` (else the folder's name). A missing or unreadable
+    path raises one line."""
+    from ..dataset import open_dataset
+
+    p = Path(path)
+    if not p.exists():
+        raise GwdataError("no such dataset folder or mix manifest", p)
+    mixed = mix_source_paths(p)
+    if mixed is not None:
+        return mixed
+    return [(str(open_dataset(p, fields=["meta"]).manifest.get("source", p.name)), p)]
+
+
 def schedule(mix_path, epoch: int, start: int, stop: int):
     """Global epoch positions ``[start, stop)`` -> (source position in the mix manifest, clip index) int64 arrays.
 

@@ -67,16 +67,9 @@ def view_name(path) -> str:
 def resolve_sources(path) -> list:
     """PATH -> [ViewSource] (datasets opened, nothing chosen yet); a missing or unreadable PATH raises one line."""
     from .. import open_dataset
-    from ..mix import mix_source_paths
+    from ..mix import named_sources
 
-    p = Path(path)
-    if not p.exists():
-        raise GwdataError("no such dataset folder or mix manifest", p)
-    mixed = mix_source_paths(p)
-    if mixed is not None:
-        return [ViewSource(n, q, open_dataset(q)) for n, q in mixed]
-    ds = open_dataset(p)
-    return [ViewSource(str(ds.manifest.get("source", p.name)), p, ds)]
+    return [ViewSource(n, q, open_dataset(q)) for n, q in named_sources(path)]
 
 
 def evenly_spaced(n_total: int, n: int) -> list:

@@ -61,17 +61,9 @@ class Source:
 
 def resolve_sources(data) -> list:
     """``--data`` (a mix manifest, or a dataset folder / manifest.json) -> [Source] with no clips chosen yet."""
-    from gwdata import open_dataset
-    from gwdata.mix import mix_source_paths
+    from gwdata.mix import named_sources
 
-    p = Path(data)
-    if not p.exists():
-        raise GwdataError("no such dataset folder or mix manifest", p)
-    mixed = mix_source_paths(p)
-    if mixed is not None:
-        return [Source(n, q) for n, q in mixed]
-    ds = open_dataset(p, fields=["meta"])
-    return [Source(str(ds.manifest.get("source", p.name)), p)]
+    return [Source(n, q) for n, q in named_sources(data)]
 
 
 def choose(n_total: int, max_clips) -> list:
