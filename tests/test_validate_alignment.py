@@ -5,8 +5,11 @@ naming it, and the documented --lidar-sweeps 2 raises no false alarm.
 One raw scene serves every test (tests/align_scenes.py): World(seed 8), 40 keyframes at 2 Hz from t = 1 s,
 CAM_FRONT at 518 wide, a 6-ring LiDAR with 2 non-key sweeps between keyframes: ~230 depth-edge points, as sparse
 as a real scene with open surroundings (below the 300 points the per-scene gate used to need). The fault: the
-camera's ego pose taken at the LiDAR time, 35 ms after the image. The 3-scene datasets are the same keyframes
-cut into scenes of 14, 13 and 13 keyframes (~50-90 edge points each: too few for a verdict alone).
+camera's ego pose taken at the LiDAR time, 35 ms after the image. The fault-in-every-scene datasets are the same
+keyframes cut into scenes of 14, 13 and 13 keyframes (~50-90 edge points each: too few for a verdict alone); the
+fault-in-one-scene dataset cuts them into 10, 10 and 20 and puts the fault in the 20-keyframe scene (a faulty
+13-keyframe scene of ~30-100 edge points is named in 2 of 10 seeds: its estimate is right but too uncertain, see
+docs/benchmarks.md).
 """
 
 import pytest
@@ -18,6 +21,7 @@ pytest.importorskip("nuscenes")
 
 SEED = 8
 CUTS = (14, 27)
+CUTS_ONE = (10, 20)  # scenes -a, -b of 10 keyframes, -c of 20: the fault goes into -c
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +30,8 @@ def sparse(tmp_path_factory):
     raw = base / "raw"
     write_scenes(raw, SEED, [("scene-0001", 1.0, 40)], lidar_sweeps=2)
     return {"base": base, "raw": raw, "late": late_camera_copy(raw, base / "raw_late"),
-            "split": split_scene_copy(raw, base / "raw_split", CUTS)}
+            "split": split_scene_copy(raw, base / "raw_split", CUTS),
+            "split_one": split_scene_copy(raw, base / "raw_split_10_20", CUTS_ONE)}
 
 
 # the warp check's LiDAR target fits planes over windows of ~4 % of the height, which a 6-ring scan (rings ~8 px
@@ -81,12 +86,13 @@ def test_fault_in_every_short_scene_fails_on_the_pool(sparse):
 
 
 def test_fault_in_one_scene_warns_naming_it(sparse):
-    one = late_camera_copy(sparse["split"], sparse["base"] / "raw_split_one", only_scenes=["scene-0001-b"])
+    one = late_camera_copy(sparse["split_one"], sparse["base"] / "raw_split_one", only_scenes=["scene-0001-c"])
     out = convert_ns(one, sparse["base"] / "split_one")
     run, src, chk = _alignment(out)
+    assert all(e.points < 120 for e in src.alignment.values())  # no scene has a verdict of its own
     assert chk.status == "warn" and run.exit_code == 0
-    assert [o[1] for o in chk.offenders] == ["scene-0001-b/CAM_FRONT"]
-    assert "scene-0001-b" in chk.offenders[0][1] and "pool" in chk.offenders[0][2]
+    assert [o[1] for o in chk.offenders] == ["scene-0001-c/CAM_FRONT"]
+    assert "pool" in chk.offenders[0][2]
     assert _alignment(out, strict=True)[0].exit_code == 1
 
 

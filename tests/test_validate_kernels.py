@@ -365,3 +365,74 @@ def test_frames_of_a_clip_with_a_broken_layout_are_checked_with_the_next_clip(tm
     r = validate(tmp_path / "ds", workers=1, progress=False).sources[0].result
     assert r.checks["schema.layout"].counts["fail"] == 1
     assert sum(r.checks["values.depth_density"].counts.values()) == L - 1  # frames 1..9: all but clip 0's first
+
+
+def test_in_boxes_follows_each_boxes_yaw_and_margin():
+    box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 2.0, np.pi / 2]])  # 4 m long along y after the yaw
+    pts = np.array([[10.0, 1.9, 1.0], [11.5, 0.0, 1.0], [10.0, 0.0, 2.5], [10.0, 2.4, 1.0]])
+    assert alignment.in_boxes(pts, box, 0.0).tolist() == [True, False, False, False]
+    assert alignment.in_boxes(pts, box, 0.6).tolist() == [True, True, True, True]
+    assert alignment.in_boxes(pts, np.zeros((0, 7)), 1.0).tolist() == [False] * 4
+
+
+def _mover_clip():
+    from gwdata.clip import TRAJECTORY_POSES
+
+    boxes = np.zeros((TRAJECTORY_POSES + 1, 3, 7), np.float32)
+    boxes[..., 3:6] = (4.0, 2.0, 1.6)
+    boxes[:, 0, 0] = 10 + 5.0 * np.arange(TRAJECTORY_POSES + 1)  # 10 m/s
+    boxes[:, 1, 0] = 20.0                                            # parked
+    boxes[:, 2, 0] = 30.0                                            # seen once: its speed is unknown
+    valid = np.zeros(boxes.shape[:2], bool)
+    valid[:, :2] = True
+    valid[2, 2] = True
+    T = np.repeat(np.eye(4)[None], 4, axis=0)
+    T[:, 0, 3] = [-1.0, -0.5, 0.0, 0.5]
+    cam = np.repeat(np.eye(4)[None], 4, axis=0)
+    cam[:, 2, 3] = 1.5
+    return {"meta": {"n_obs": 2, "n_fut": 2, "step_s": 0.5}, "T_cur_ego": T, "T_ego_cam": cam,
+            "agents": {"boxes": boxes, "valid": valid, "track_ids": np.array(["a", "b", "c"]),
+                       "categories": np.array(["vehicle"] * 3)}}
+
+
+def test_movers_are_the_moving_boxes_at_the_frames_box_time():
+    from gwdata.validate.scan import _movers
+
+    th = thresholds_for("lidar")
+    clip = _mover_clip()
+    assert _movers(clip, 0, th) is None  # a past frame: no boxes at its time
+    T, boxes = _movers(clip, 1, th)  # the current frame: box slot 0; the parked box stays
+    assert np.allclose(T, clip["T_cur_ego"][1] @ clip["T_ego_cam"][1])
+    assert boxes[:, 0].tolist() == [10.0]
+    _, boxes = _movers(clip, 3, th)  # 1 s later: slot 2, where the once-seen box counts as moving
+    assert sorted(boxes[:, 0].tolist()) == [20.0, 30.0]
+
+
+def test_moving_boxes_leave_both_curves_and_the_frame_keeps_its_weight():
+    rng = np.random.default_rng(3)
+    H, W = 120, 240
+    image = (rng.random((H, W)) * 255).astype(np.uint8)
+    # two depth edges on every scan line, at x = 60 and x = 180, with no returns in between to pair across
+    depth = np.zeros((H, W), np.float32)
+    depth[::8, 0:110:3], depth[::8, 60:110:3] = 10.0, 30.0
+    depth[::8, 132::3], depth[::8, 180::3] = 10.0, 30.0
+    right = depth.copy()
+    right[:, :120] = 0.0
+    K = np.array([[200.0, 0, W / 2], [0, 200.0, H / 2], [0, 0, 1]])
+    M = np.eye(4)
+    M[2, 3] = -5.0  # 10 m/s forward over 0.5 s
+    th = thresholds_for("lidar")
+    g0, t0, n0 = alignment.frame_scores(image, depth, K, "lidar", th, (M, 0.5))
+    g_r, t_r, n_r = alignment.frame_scores(image, right, K, "lidar", th, (M, 0.5))
+    # a mover around the left edge's points (x = -3 m at 10 m in this camera), its margin short of the right's
+    left = (np.eye(4), np.array([[-3.0, 0.0, 10.0, 2.0, 100.0, 2.0, 0.0]]))
+    g, t, n = alignment.frame_scores(image, depth, K, "lidar", th, (M, 0.5), movers=left)
+    assert n == n0 == 2 * n_r > 0  # the frame keeps the weight of all its points ...
+    assert np.allclose(g, g_r * n / n_r) and np.allclose(t, t_r * n / n_r)  # ... scored on the still ones
+    assert not np.allclose(g, g0)
+    everything = (np.eye(4), np.array([[0.0, 0.0, 10.0, 100.0, 100.0, 100.0, 0.0]]))
+    g1, t1, n1 = alignment.frame_scores(image, depth, K, "lidar", th, (M, 0.5), movers=everything)
+    assert n1 == n0 and np.array_equal(g1, g0) and not np.any(t1)  # only movers: no time evidence
+    elsewhere = (np.eye(4), np.array([[0.0, 0.0, 500.0, 1.0, 1.0, 1.0, 0.0]]))
+    g2, t2, _ = alignment.frame_scores(image, depth, K, "lidar", th, (M, 0.5), movers=elsewhere)
+    assert np.array_equal(g2, g0) and np.array_equal(t2, t0)

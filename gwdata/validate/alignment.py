@@ -146,7 +146,23 @@ def _sample(G, mx, my, n):
     return vals.reshape(mx.shape).sum(-1).astype(np.float64)
 
 
-def frame_scores(image, depth, K, kind: str, th, motion=None, sparse=None) -> tuple:
+def in_boxes(points, boxes, margin: float) -> np.ndarray:
+    """(N,) bool: which of ``points`` (N, 3) lie inside any of ``boxes`` (M, 7) [x, y, z, length, width,
+    height, yaw] grown by ``margin`` on every side; points and boxes in one frame (z up, yaw about z)."""
+    points = np.asarray(points, dtype=np.float64)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    if points.size == 0 or boxes.size == 0:
+        return np.zeros(len(points), bool)
+    d = points[:, None, :] - boxes[None, :, :3]            # (N, M, 3)
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    lx = c * d[..., 0] + s * d[..., 1]                     # into each box's own axes
+    ly = -s * d[..., 0] + c * d[..., 1]
+    inside = (np.abs(lx) <= boxes[:, 3] / 2 + margin) & (np.abs(ly) <= boxes[:, 4] / 2 + margin) & \
+             (np.abs(d[..., 2]) <= boxes[:, 5] / 2 + margin)
+    return inside.any(axis=1)
+
+
+def frame_scores(image, depth, K, kind: str, th, motion=None, sparse=None, movers=None) -> tuple:
     """Scores of one frame (uint8 image, grey or BGR; depth (H, W), with its :class:`SparseDepth` where already
     found): (summed scores over the shift/zoom grid (S, Sy, Z), summed scores over the time-offset grid (D,) or
     zeros, number of edge points).
@@ -154,6 +170,12 @@ def frame_scores(image, depth, K, kind: str, th, motion=None, sparse=None) -> tu
     ``motion`` = (M (4, 4), dt): the camera's motion T_later<-earlier over dt seconds around this frame (from
     rel_pose), which turns a time offset d between depth and image into a rigid correction of the depth points:
     depth taken at t + d is moved into the camera at t by inv(M^(d / dt)).
+
+    ``movers`` = (T_box_cam (4, 4), boxes (M, 7)): the boxes of road users moving at this frame's time in a frame
+    that T_box_cam maps this camera into. Depth-edge points within ``align_mover_margin_m`` of them leave both
+    curves: the time correction models the camera's own motion only (an agent's edges move with the agent and pull
+    the estimate toward whatever offset its motion mimics), and with ``--lidar-sweeps`` an agent's returns from
+    the other sweeps lie up to a sweep interval's travel off it. The frame keeps the weight of all its points.
     """
     shifts, yshifts, zooms = grid(th)
     times = time_grid(th)
@@ -169,27 +191,34 @@ def frame_scores(image, depth, K, kind: str, th, motion=None, sparse=None) -> tu
     G = gradient_map(image)
     K = np.asarray(K, dtype=np.float64)
     cx, cy = K[0, 2], K[1, 2]
-    zx = cx + (1 + zooms[:, None]) * (x[None] - cx)        # (Z, N)
-    zy = cy + (1 + zooms[:, None]) * (y[None] - cy)
+    P = np.stack([(x - cx) / K[0, 0] * z, (y - cy) / K[1, 1] * z, z], 1)
+    still = np.ones(n, bool)
+    if movers is not None and len(movers[1]):
+        T = np.asarray(movers[0], dtype=np.float64)
+        still = ~in_boxes(P @ T[:3, :3].T + T[:3, 3], movers[1], th.align_mover_margin_m)
+    gs = still if still.any() else np.ones(n, bool)  # a frame of movers only: scored as before
+    ns = int(gs.sum())
+    zx = cx + (1 + zooms[:, None]) * (x[gs][None] - cx)        # (Z, N)
+    zy = cy + (1 + zooms[:, None]) * (y[gs][None] - cy)
     mx = zx[None, None] + shifts[:, None, None, None]     # (S, 1, Z, N)
     my = zy[None, None] + yshifts[None, :, None, None]    # (1, Sy, Z, N)
     mx, my = np.broadcast_arrays(mx, my)
-    grid_scores = _sample(G, mx, my, n)
+    grid_scores = _sample(G, mx, my, ns) * (n / ns)  # the frame keeps the weight of its n points
     time_scores = np.zeros(len(times))
     if motion is not None and np.isfinite(motion[0]).all() and motion[1] > 0:
         M, dt = motion
-        P = np.stack([(x - cx) / K[0, 0] * z, (y - cy) / K[1, 1] * z, z], 1)
         Ra, ta = _fractional(M, times / dt)
         Q = (P[None] - ta[:, None]) @ Ra  # row vectors: (P - t) R = (R^T (P - t))^T, into the camera at t
         zq = np.maximum(Q[..., 2], 1e-3)
         tx = K[0, 0] * Q[..., 0] / zq + cx
         ty = K[1, 1] * Q[..., 1] / zq + cy
-        # the time curve: the gradient blurred by align_time_blur_px (a LiDAR edge point sits anywhere within the
-        # ~2.6 px between two returns, so an unblurred 1-px gradient ridge turns each point's curve into a spike
-        # train), and each point weighted by how far the searched offsets move it (a far point or one near the
+        # the time curve: the gradient blurred (a LiDAR edge point sits anywhere between two returns, ~2.6 px
+        # apart at 518 wide, so an unblurred 1-px gradient ridge turns each point's curve into a spike train;
+        # the blur scales with the width as that spacing does), and each point weighted by how far the searched offsets move it (a far point or one near the
         # principal point of a forward-driving camera barely moves: its score says nothing about time)
-        Gt = cv2.GaussianBlur(G, (0, 0), th.align_time_blur_px) if th.align_time_blur_px > 0 else G
-        w = np.hypot(tx[-1] - tx[0], ty[-1] - ty[0])
+        sigma = th.align_time_blur_px + th.align_time_blur_width * W
+        Gt = cv2.GaussianBlur(G, (0, 0), sigma) if sigma > 0 else G
+        w = np.where(still, np.hypot(tx[-1] - tx[0], ty[-1] - ty[0]), 0.0)
         if w.sum() > 1e-9:
             vals = cv2.remap(Gt, np.ascontiguousarray(tx, dtype=np.float32), np.ascontiguousarray(ty, dtype=np.float32),
                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)

@@ -33,6 +33,7 @@ from .thresholds import thresholds_for
 
 SMALL_FIELDS = ("meta", "intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory",
                 "ego_status", "ego_status_valid", "agents", "map")
+TRAJ_STEP_S = 0.5  # the clip's agent boxes are at the current frame and the trajectory's times, 0.5 s apart
 DEPTH_BINS = np.concatenate([[0.0], np.geomspace(0.1, 300.0, 61)])
 WARP_BINS = np.concatenate([[0.0], np.geomspace(1e-4, 2.0, 57)])
 
@@ -235,8 +236,10 @@ class ChunkScanner:
             if image is not None and depth is not None and \
                     (th.align_frame_share <= 1 or zlib.crc32(str(tok).encode()) % th.align_frame_share == 0):
                 motion = _motion(clip, k)
+                # dense depth is rendered at its image's own instant: its movers are where the image shows them
+                movers = _movers(clip, k, th) if self.kind != "dense" else None
                 scores, tscores, n = alignment.frame_scores(image, depth, clip["intrinsics"][k], self.kind, th,
-                                                            motion, sparse=f.sparse)
+                                                            motion, sparse=f.sparse, movers=movers)
                 acc = r.align.get(stream_key)
                 if acc is None:
                     acc = r.align[stream_key] = alignment.AlignmentAccumulator.empty(th)
@@ -310,6 +313,37 @@ def _motion(clip, k: int):
         if 0 <= a and b < F and np.isfinite(rel[b]).all() and t[b] > t[a]:
             return rel[b], float(t[b] - t[a])
     return None
+
+
+def _movers(clip, k: int, th):
+    """(T_cur_cam (4, 4), boxes (M, 7)) of the road users moving at clip frame k's time, in the current ego frame,
+    or None where the clip has no boxes at that time. A clip's boxes are at the current frame and the trajectory
+    times after it (0.5 s apart), so frame k has them when it is the current frame or a future frame on that grid;
+    a box whose track has no neighbouring box time to measure its speed by counts as moving."""
+    ag = clip.get("agents")
+    meta = clip["meta"]
+    if ag is None or len(ag["track_ids"]) == 0:
+        return None
+    step = float(meta["step_s"])
+    j = k - (int(meta["n_obs"]) - 1)
+    slots = round(j * step / TRAJ_STEP_S) if step > 0 else -1
+    if j < 0 or slots >= ag["boxes"].shape[0] or abs(slots * TRAJ_STEP_S - j * step) > 1e-6:
+        return None
+    boxes, valid = np.asarray(ag["boxes"], np.float64), np.asarray(ag["valid"], bool)
+    here = valid[slots]
+    if not here.any():
+        return None
+    speed = np.full(here.shape, np.inf)
+    for o in (slots - 1, slots + 1):
+        if 0 <= o < boxes.shape[0]:
+            both = here & valid[o]
+            v = np.linalg.norm(boxes[slots, :, :2] - boxes[o, :, :2], axis=-1) / TRAJ_STEP_S
+            speed = np.where(both, np.where(np.isfinite(speed), np.maximum(speed, v), v), speed)
+    moving = here & (speed > th.align_mover_speed_mps)
+    T = np.asarray(clip["T_cur_ego"][k], np.float64) @ np.asarray(clip["T_ego_cam"][k], np.float64)
+    if not np.isfinite(T).all():
+        return None
+    return T, boxes[slots][moving]
 
 
 def scan_job(job: dict) -> ChunkResult:

@@ -94,8 +94,18 @@ class Thresholds:
     align_time_max_s: float = 0.020          # |estimated time offset| beyond this, scoring higher than offset 0
                                              # in align_time_beat_share of the bootstrap draws, fails
     align_time_beat_share: float = 0.95      # one-sided: the estimate beats "no offset" in this share of draws
-    align_time_blur_px: float = 1.0          # Gaussian sigma of the gradient the time curve samples
+    align_time_blur_px: float = 0.0          # Gaussian sigma of the gradient the time curve samples, pixels
+    align_time_blur_width: float = 0.0039    # plus this share of the image width (lidar: a scan-line edge
+                                             # lies anywhere between two returns, ~0.5 % of the width apart;
+                                             # 0.7-4 px measured at 518 wide, 2 px least biased)
     align_frame_share: int = 1               # score every n-th stored frame (by token hash)
+    align_mover_margin_m: float = 2.5        # depth-edge points within this of a moving road user's box leave the
+                                             # alignment (its time model is the camera's own motion; merged
+                                             # sweeps smear a mover by its travel between them: 1.7 m at 10 m/s
+                                             # for the synthetic rig's 167 ms; 1.0 m, time curve only, left
+                                             # --lidar-sweeps 2 with 2 warnings in 10 seeds, this none; the
+                                             # one-sweep figures equal)
+    align_mover_speed_mps: float = 0.5       # a box moving faster than this between adjacent box times moves
     align_judge_shift_zoom: bool = False     # lidar: shift/zoom are reported only (moving agents and few edges
                                              # leave false peaks); the time offset is judged
 
@@ -123,6 +133,8 @@ _DENSE = replace(
     align_shift_grid_px=2,                   # dense edges are exact: a smaller grid, and beyond it is a failure
     align_zoom_grid=(-0.02, 0.02, 0.005),
     align_time_max_s=0.010,
+    align_time_blur_px=1.0,                  # dense edges are exact to the pixel
+    align_time_blur_width=0.0,
     align_frame_share=2,                     # dense frames carry thousands of edge points: half of them suffice
     align_judge_shift_zoom=True,
 )
