@@ -133,8 +133,8 @@ def test_clean_lidar_passes_with_margin(clean518):
         if c.threshold is not None and c.worst is not None and name != "geometry.alignment":
             assert c.margin() > 1.0, (name, c.worst, c.threshold)
     est = src.alignment["scene-0001/CAM_FRONT"]
-    # the correct clip peaks near zero time offset, well inside the 20 ms threshold
-    assert abs(est.time_offset) < 0.016 and est.contrast > 2.0
+    # the correct clip peaks near zero time offset, well inside the 15 ms threshold
+    assert abs(est.time_offset) < 0.012 and est.contrast > 2.0  # under the 0.8 warning line
     assert run.exit_code == 0
 
 

@@ -117,7 +117,7 @@ def test_report_is_self_contained_and_shows_the_failing_figure(sparse, tmp_path)
         assert img is not None and img.shape[0] > 50 and img.shape[1] > 50
     row = summary["sources"][0]["checks"]["geometry.alignment"]
     assert row["status"] == "fail" and row["margin"] < 1.0  # the row shows the failing figure
-    assert "time offset ms [95% CI], threshold ±20 ms" in page and "(not judged)" in page
+    assert "time offset ms [95% CI], threshold ±15 ms" in page and "(not judged)" in page
     assert "zoomed crop" in page and "href='#src0'" in page
 
 

@@ -436,3 +436,22 @@ def test_moving_boxes_leave_both_curves_and_the_frame_keeps_its_weight():
     elsewhere = (np.eye(4), np.array([[0.0, 0.0, 500.0, 1.0, 1.0, 1.0, 0.0]]))
     g2, t2, _ = alignment.frame_scores(image, depth, K, "lidar", th, (M, 0.5), movers=elsewhere)
     assert np.array_equal(g2, g0) and np.array_equal(t2, t0)
+
+
+def test_the_lidar_edge_score_minimum_is_lower_below_400_px():
+    from gwdata.validate.findings import FAIL, PASS, WARN
+
+    th = thresholds_for("lidar")
+
+    def verdict(contrast, width, offset=0.0, beats=0.3):
+        p = alignment.PooledEstimate(camera="CAM_FRONT", scenes=1, unit="blocks", time_offset=offset,
+                                     time_ci=(offset - 0.005, offset + 0.005), time_beats_zero=beats,
+                                     time_interior=True, time_points=250, points=250, frames=40, contrast=contrast)
+        return alignment.pooled_verdict(p, th, width)[0]
+
+    # a clean 224-wide scene's lowest measured edge score (1.54) passes there, and would warn at 518
+    assert verdict(1.54, 224) == PASS and verdict(1.54, 518) == WARN
+    assert verdict(1.10, 224) == FAIL and verdict(1.25, 518) == FAIL
+    # the time offset threshold: 15 ms, judged with the paired test
+    assert verdict(2.0, 518, 0.016, 0.99) == FAIL and verdict(2.0, 518, 0.016, 0.90) == WARN
+    assert verdict(2.0, 518, 0.011, 0.99) == PASS

@@ -386,6 +386,11 @@ def estimate(acc: AlignmentAccumulator, th, seed: int = 0) -> AlignmentEstimate:
         curve_zoom=curve[i0[0], i0[1], :].tolist(), curve_time=tcurve.tolist())
 
 
+def min_contrast(th, width: int) -> float:
+    """The edge-score minimum for images ``width`` pixels wide."""
+    return th.align_min_contrast if width >= th.align_narrow_px else th.align_min_contrast_narrow
+
+
 def scene_verdict(est: AlignmentEstimate, th, width: int):
     """(status, figure, reason) of one scene/camera estimate for images ``width`` pixels wide. The time offset
     and the edge score are judged on the camera's pool (:func:`pooled_verdict`); a scene is judged here only on
@@ -397,7 +402,7 @@ def scene_verdict(est: AlignmentEstimate, th, width: int):
              f"{est.zoom_ci[0]:+.2%}, {est.zoom_ci[1]:+.2%}], edge score {est.contrast:.2f} over {est.points} edge "
              f"points in {est.frames} frames")
     if (not th.align_judge_shift_zoom or est.points < th.align_min_edge_points or width < th.align_min_width_px
-            or est.contrast < th.align_min_contrast):
+            or est.contrast < min_contrast(th, width)):
         return PASS, None, where
     zoom_max = th.align_zoom_max_px / (width / 2)
 
@@ -504,21 +509,22 @@ def pooled_verdict(p: PooledEstimate, th, width: int):
     a time offset whose CI holds 0 counts at most 1.0), None without a verdict; status ``skip`` where the check
     cannot judge at this width."""
     from .findings import FAIL, PASS, SKIP, WARN
+    floor = min_contrast(th, width)
     where = (f"time offset {_ms(p.time_offset)} ms [95% CI {_ms(p.time_ci[0])}, {_ms(p.time_ci[1])}] against "
-             f"{1000 * th.align_time_max_s:.0f} ms, beats 0 in {p.time_beats_zero:.0%} of draws, edge score {p.contrast:.2f} (min {th.align_min_contrast}), "
+             f"{1000 * th.align_time_max_s:.0f} ms, beats 0 in {p.time_beats_zero:.0%} of draws, edge score {p.contrast:.2f} (min {floor}), "
              f"{p.time_points} edge points in {p.frames} frames of {p.scenes} scene(s), CI over {p.unit}")
     if width < th.align_min_width_px:
         return SKIP, None, f"not judged at {width} px (sub-pixel effects dominate below {th.align_min_width_px} px; {where})"
     if p.points < th.align_min_edge_points:
         return WARN, None, f"too few depth-edge points for a verdict ({where})"
-    share_c = th.align_min_contrast / max(p.contrast, 1e-9)
+    share_c = floor / max(p.contrast, 1e-9)
     share_t = abs(p.time_offset) / th.align_time_max_s
     if p.time_points < th.align_min_edge_points:
         share_t = 0.0
     elif p.time_beats_zero < th.align_time_beat_share:
         share_t = min(share_t, 1.0)
     figure = max(share_c, share_t)
-    if p.contrast < th.align_min_contrast:
+    if p.contrast < floor:
         return FAIL, figure, f"depth edges do not follow image edges ({where})"
     if p.time_points >= th.align_min_edge_points:
         if not p.time_interior:
@@ -526,7 +532,7 @@ def pooled_verdict(p: PooledEstimate, th, width: int):
         if abs(p.time_offset) > th.align_time_max_s and p.time_beats_zero >= th.align_time_beat_share:
             return FAIL, figure, f"depth is misaligned with the image: time offset between depth and image ({where})"
     near = th.near_threshold
-    if abs(p.time_offset) > near * th.align_time_max_s or p.contrast < th.align_min_contrast / near:
+    if abs(p.time_offset) > near * th.align_time_max_s or p.contrast < floor / near:
         return WARN, figure, f"alignment near a threshold ({where})"
     return PASS, figure, where
 

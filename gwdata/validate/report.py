@@ -375,7 +375,8 @@ def _alignment_table(src) -> str:
     thr = f"±{1000 * th.align_time_max_s:.0f} ms"
     nj = "" if th.align_judge_shift_zoom else " <i>(not judged)</i>"
     rows = [f"<tr><th>scene/camera</th><th>time offset ms [95% CI], threshold {thr}</th><th>shift x px [95% CI]"
-            f"</th><th>shift y px [95% CI]</th><th>zoom % [95% CI]</th><th>edge score (min {th.align_min_contrast})"
+            f"</th><th>shift y px [95% CI]</th><th>zoom % [95% CI]</th><th>edge score (min {th.align_min_contrast}"
+            f"{'' if th.align_min_contrast_narrow == th.align_min_contrast else f', {th.align_min_contrast_narrow} below {th.align_narrow_px} px'})"
             "</th><th>edge points</th><th>frames</th></tr>"]
     for cam, p in src.pooled.items():
         rows.append(f"<tr><td><b>{html.escape(cam)} pooled over {p.scenes} scene(s), CI over {p.unit}</b></td>"

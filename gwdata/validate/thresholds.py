@@ -82,7 +82,11 @@ class Thresholds:
     align_depth_step: float = 0.1            # a depth edge: the neighbour is this much (relative) farther
     align_min_edge_points: int = 120         # fewer depth-edge points pooled for a camera: no verdict (warning)
     align_min_contrast: float = 1.3          # edge score at the best alignment (1.0 = edges land at random;
-                                             # clean sparse 40-keyframe scenes 1.73-2.46, denser ones 1.9-2.7)
+                                             # clean sparse 40-keyframe scenes 1.72-2.55, denser ones 1.9-2.7)
+    align_min_contrast_narrow: float = 1.15  # the edge-score minimum below align_narrow_px (a downscaled image's
+                                             # edges are softer: clean scenes 1.54-2.16 at 224 wide against
+                                             # 1.72-2.55 at 518-528; the same margin over the floor)
+    align_narrow_px: int = 400               # images narrower than this get align_min_contrast_narrow
     align_shift_max_px: float = 1.0          # |estimated shift| beyond this, with a CI excluding 0, fails
     align_zoom_max_px: float = 1.5           # |zoom| x W / 2 (displacement at the image border) beyond this fails
     align_min_width_px: int = 200            # narrower images get the estimates but no verdict (sub-pixel effects
@@ -91,8 +95,9 @@ class Thresholds:
     align_estimate_y: bool = False           # lidar: scan-line edges are vertical structures, blind to y shifts
     align_zoom_grid: tuple = (-0.04, 0.04, 0.005)  # searched zooms (start, stop, step)
     align_time_grid: tuple = (-0.1, 0.1, 0.005)   # searched depth-after-image time offsets, s
-    align_time_max_s: float = 0.020          # |estimated time offset| beyond this, scoring higher than offset 0
-                                             # in align_time_beat_share of the bootstrap draws, fails
+    align_time_max_s: float = 0.015          # |estimated time offset| beyond this, scoring higher than offset 0
+                                             # in align_time_beat_share of the bootstrap draws, fails (lidar:
+                                             # clean sparse scenes within 8.9 ms over 5 options x 10 seeds)
     align_time_beat_share: float = 0.95      # one-sided: the estimate beats "no offset" in this share of draws
     align_time_blur_px: float = 0.0          # Gaussian sigma of the gradient the time curve samples, pixels
     align_time_blur_width: float = 0.0039    # plus this share of the image width (lidar: a scan-line edge
@@ -127,6 +132,7 @@ _DENSE = replace(
     warp_max_points=20000,                   # the ~10000-pixel grid decides
     align_min_edge_points=500,
     align_min_contrast=1.6,                  # clean dense data 2.6
+    align_min_contrast_narrow=1.6,
     align_shift_max_px=0.5,
     align_zoom_max_px=0.75,
     align_estimate_y=True,
