@@ -217,7 +217,8 @@ def frame_scores(image, depth, K, kind: str, th, motion=None, sparse=None, mover
         # the blur scales with the width as that spacing does), and each point weighted by how far the searched offsets move it (a far point or one near the
         # principal point of a forward-driving camera barely moves: its score says nothing about time)
         sigma = th.align_time_blur_px + th.align_time_blur_width * W
-        Gt = cv2.GaussianBlur(G, (0, 0), sigma) if sigma > 0 else G
+        k = 2 * int(np.ceil(2.5 * sigma)) + 1  # OpenCV's default 8-sigma kernel costs twice as much at 2 px
+        Gt = cv2.GaussianBlur(G, (k, k), sigma) if sigma > 0 else G
         w = np.where(still, np.hypot(tx[-1] - tx[0], ty[-1] - ty[0]), 0.0)
         if w.sum() > 1e-9:
             vals = cv2.remap(Gt, np.ascontiguousarray(tx, dtype=np.float32), np.ascontiguousarray(ty, dtype=np.float32),
