@@ -83,7 +83,7 @@ def main():
                            "validate_ms_per_clip": round(1000 * val_wall / max(r.clips, 1), 1),
                            "decode_share": round(r.decode_s / max(r.decode_s + r.check_s, 1e-9), 3)})
         rows.append({"source": name, "clips": r.clips, "frames": r.frames, "rounds": rounds,
-                     "median_ratio": statistics.median(x["ratio"] for x in rounds)})
+                     "median_ratio": round(statistics.median(x["ratio"] for x in rounds), 3)})
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=REPO).stdout.strip()
     print(json.dumps({"commit": commit, "rows": rows}, indent=1))
