@@ -181,11 +181,13 @@ def contact_sheet(clip) -> str:
     return _png(fig)
 
 
-def edge_crop(clip, est, kind: str, size: int = 128) -> str:
+def edge_crop(clip, est, kind: str, size: int = 64) -> str:
     """A ``size`` x ``size`` crop at the stored resolution of the clip's current frame where the estimated time
     offset moves the depth edges most (the densest edges without an estimate): the depth drawn as points over the image as stored, and beside it the same points moved by the
-    estimated time offset (through the clip's motion) - the correction the estimate proposes. About 3.5 times
-    enlarged, nearest-neighbour, with a depth colour bar: a 1-2 px misalignment of LiDAR edges is visible."""
+    estimated time offset (through the clip's motion) - the correction the estimate proposes. About 7 times
+    enlarged, nearest-neighbour, with a depth colour bar; the depth-edge points (midway between a near and a far
+    return) are drawn as white bars, which sit on the image's edges where depth and image agree: a 1-2 px
+    misalignment of LiDAR edges (0.2 m at 10 m) shows as a gap between bar and edge."""
     import matplotlib.pyplot as plt
     from .scan import _motion
     meta = clip["meta"]
@@ -220,20 +222,26 @@ def edge_crop(clip, est, kind: str, size: int = 128) -> str:
     d = depth[y0:y0 + c, x0:x0 + c][v, u].astype(np.float64)
     vmax = float(np.percentile(d, 95)) if d.size else 1.0
     fig, axes = plt.subplots(1, 2, figsize=(13, 6.6))
-    panels = [(u.astype(np.float64), v.astype(np.float64), "depth as stored")]
+    inside = (x >= x0) & (x < x0 + c) & (y >= y0) & (y < y0 + c)
+    ex, ey, ez = x[inside], y[inside], z[inside]
+    panels = [(u.astype(np.float64), v.astype(np.float64), ex - x0, ey - y0, "depth as stored")]
     if motion is not None and est is not None:
         M, dt = motion
-        uu, vv = u + x0, v + y0
-        P = np.stack([(uu - K[0, 2]) / K[0, 0] * d, (vv - K[1, 2]) / K[1, 1] * d, d], 1)
         R, t = alignment._fractional(M, np.array([est.time_offset / dt]))
-        Q = (P - t[0]) @ R[0]
-        zq = np.maximum(Q[:, 2], 1e-3)
-        panels.append((K[0, 0] * Q[:, 0] / zq + K[0, 2] - x0, K[1, 1] * Q[:, 1] / zq + K[1, 2] - y0,
+
+        def moved(px, py, pz):
+            P = np.stack([(px - K[0, 2]) / K[0, 0] * pz, (py - K[1, 2]) / K[1, 1] * pz, pz], 1)
+            Q = (P - t[0]) @ R[0]
+            zq = np.maximum(Q[:, 2], 1e-3)
+            return K[0, 0] * Q[:, 0] / zq + K[0, 2] - x0, K[1, 1] * Q[:, 1] / zq + K[1, 2] - y0
+
+        panels.append((*moved(u + x0, v + y0, d), *moved(ex, ey, ez),
                        f"moved by the estimated {1000 * est.time_offset:+.1f} ms"))
-    for ax, (pu, pv, title) in zip(axes, panels):
+    for ax, (pu, pv, eu, ev, title) in zip(axes, panels):
         ax.imshow(img[y0:y0 + c, x0:x0 + c], interpolation="nearest")
-        sc = ax.scatter(pu, pv, c=d, s=10, cmap="turbo", vmin=0, vmax=vmax, linewidths=0)
-        ax.set_title(title, fontsize=8)
+        sc = ax.scatter(pu, pv, c=d, s=28, cmap="turbo", vmin=0, vmax=vmax, linewidths=0)
+        ax.scatter(eu, ev, marker="|", s=260, c="white", linewidths=1.6)
+        ax.set_title(title + " (white bars: depth edges)", fontsize=8)
         ax.set_xlim(-0.5, c - 0.5)
         ax.set_ylim(c - 0.5, -0.5)
         ax.set_xticks([])

@@ -104,13 +104,14 @@ class Thresholds:
                                              # lies anywhere between two returns, ~0.5 % of the width apart;
                                              # 0.7-4 px measured at 518 wide, 2 px least biased)
     align_frame_share: int = 1               # score every n-th stored frame (by token hash)
-    align_mover_margin_m: float = 2.5        # depth-edge points within this of a moving road user's box leave the
-                                             # alignment (its time model is the camera's own motion; merged
+    align_mover_margin_m: float = 2.5        # lidar: depth-edge points within this of a moving road user's box
+                                             # leave the alignment (dense depth, rendered at its image's
+                                             # instant, keeps them; the time model is the camera's own motion; merged
                                              # sweeps smear a mover by its travel between them: 1.7 m at 10 m/s
                                              # for the synthetic rig's 167 ms; 1.0 m, time curve only, left
                                              # --lidar-sweeps 2 with 2 warnings in 10 seeds, this none; the
                                              # one-sweep figures equal)
-    align_mover_speed_mps: float = 0.5       # a box moving faster than this between adjacent box times moves
+    align_mover_speed_mps: float = 0.5       # lidar: a box faster than this between adjacent box times moves
     align_judge_shift_zoom: bool = False     # lidar: shift/zoom are reported only (moving agents and few edges
                                              # leave false peaks); the time offset is judged
 
