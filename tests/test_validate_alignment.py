@@ -8,7 +8,7 @@ as a real scene with open surroundings (below the 300 points the per-scene gate 
 camera's ego pose taken at the LiDAR time, 35 ms after the image. The fault-in-every-scene datasets are the same
 keyframes cut into scenes of 14, 13 and 13 keyframes (~50-90 edge points each: too few for a verdict alone); the
 fault-in-one-scene dataset cuts them into 10, 10 and 20 and puts the fault in the 20-keyframe scene (a faulty
-13-keyframe scene of ~30-100 edge points is named in 2 of 10 seeds: its estimate is right but too uncertain, see
+13-keyframe scene of ~30-100 edge points is named in 1 of 10 seeds: its estimate is right but too uncertain, see
 docs/benchmarks.md).
 """
 

@@ -381,14 +381,19 @@ def _mover_clip():
     boxes = np.zeros((TRAJECTORY_POSES + 1, 3, 7), np.float32)
     boxes[..., 3:6] = (4.0, 2.0, 1.6)
     boxes[:, 0, 0] = 10 + 5.0 * np.arange(TRAJECTORY_POSES + 1)  # 10 m/s
-    boxes[:, 1, 0] = 20.0                                            # parked
+    boxes[:, 1, 0] = 25.0                                            # parked
     boxes[:, 2, 0] = 30.0                                            # seen once: its speed is unknown
     valid = np.zeros(boxes.shape[:2], bool)
     valid[:, :2] = True
     valid[2, 2] = True
+    # ego k -> current ego: a yaw and a translation per frame; camera -> ego: OpenCV axes into FLU, 1.5 m up
+    # (rotations, so that a reversed composition or a wrong frame index shows)
     T = np.repeat(np.eye(4)[None], 4, axis=0)
-    T[:, 0, 3] = [-1.0, -0.5, 0.0, 0.5]
+    for k, (yaw, x) in enumerate([(-0.1, -1.0), (0.0, 0.0), (0.05, 1.0), (0.1, 2.0)]):
+        T[k, :2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T[k, 0, 3] = x
     cam = np.repeat(np.eye(4)[None], 4, axis=0)
+    cam[:, :3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
     cam[:, 2, 3] = 1.5
     return {"meta": {"n_obs": 2, "n_fut": 2, "step_s": 0.5}, "T_cur_ego": T, "T_ego_cam": cam,
             "agents": {"boxes": boxes, "valid": valid, "track_ids": np.array(["a", "b", "c"]),
@@ -404,7 +409,8 @@ def test_movers_are_the_moving_boxes_at_the_frames_box_time():
     T, boxes = _movers(clip, 1, th)  # the current frame: box slot 0; the parked box stays
     assert np.allclose(T, clip["T_cur_ego"][1] @ clip["T_ego_cam"][1])
     assert boxes[:, 0].tolist() == [10.0]
-    _, boxes = _movers(clip, 3, th)  # 1 s later: slot 2, where the once-seen box counts as moving
+    T, boxes = _movers(clip, 3, th)  # 1 s later: slot 2 (the moving box at 20 m), where the once-seen box counts
+    assert np.allclose(T, clip["T_cur_ego"][3] @ clip["T_ego_cam"][3])  # as moving and the parked one stays out
     assert sorted(boxes[:, 0].tolist()) == [20.0, 30.0]
 
 
@@ -425,7 +431,9 @@ def test_moving_boxes_leave_both_curves_and_the_frame_keeps_its_weight():
     g0, t0, n0 = alignment.frame_scores(image, depth, K, "lidar", th, (M, 0.5))
     g_r, t_r, n_r = alignment.frame_scores(image, right, K, "lidar", th, (M, 0.5))
     # a mover around the left edge's points (x = -3 m at 10 m in this camera), its margin short of the right's
-    left = (np.eye(4), np.array([[-3.0, 0.0, 10.0, 2.0, 100.0, 2.0, 0.0]]))
+    # (x = +3 m), given in an ego frame (FLU, the camera 1.5 m up) that T_box_cam maps the camera into
+    T_box_cam = np.array([[0.0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]])
+    left = (T_box_cam, np.array([[10.0, 3.0, 1.5, 2.0, 2.0, 100.0, 0.0]]))
     g, t, n = alignment.frame_scores(image, depth, K, "lidar", th, (M, 0.5), movers=left)
     assert n == n0 == 2 * n_r > 0  # the frame keeps the weight of all its points ...
     assert np.allclose(g, g_r * n / n_r) and np.allclose(t, t_r * n / n_r)  # ... scored on the still ones

@@ -187,7 +187,8 @@ def edge_crop(clip, est, kind: str, size: int = 64) -> str:
     estimated time offset (through the clip's motion) - the correction the estimate proposes. About 7 times
     enlarged, nearest-neighbour, with a depth colour bar; the depth-edge points (midway between a near and a far
     return) are drawn as white bars, which sit on the image's edges where depth and image agree: a 1-2 px
-    misalignment of LiDAR edges (0.2 m at 10 m) shows as a gap between bar and edge."""
+    misalignment of LiDAR edges (a 25 ms timing error at 10 m/s: depth 0.2 m off) shows as a gap between
+    bar and edge."""
     import matplotlib.pyplot as plt
     from .scan import _motion
     meta = clip["meta"]

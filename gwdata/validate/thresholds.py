@@ -82,7 +82,8 @@ class Thresholds:
     align_depth_step: float = 0.1            # a depth edge: the neighbour is this much (relative) farther
     align_min_edge_points: int = 120         # fewer depth-edge points pooled for a camera: no verdict (warning)
     align_min_contrast: float = 1.3          # edge score at the best alignment (1.0 = edges land at random;
-                                             # clean sparse 40-keyframe scenes 1.72-2.55, denser ones 1.9-2.7)
+                                             # clean sparse 40-keyframe scenes 1.72-2.55, with
+                                             # --lidar-sweeps 2 from 1.63; denser ones 1.9-2.7)
     align_min_contrast_narrow: float = 1.15  # the edge-score minimum below align_narrow_px (a downscaled image's
                                              # edges are softer: clean scenes 1.54-2.16 at 224 wide against
                                              # 1.72-2.55 at 518-528; the same margin over the floor)
@@ -105,12 +106,12 @@ class Thresholds:
                                              # 0.7-4 px measured at 518 wide, 2 px least biased)
     align_frame_share: int = 1               # score every n-th stored frame (by token hash)
     align_mover_margin_m: float = 2.5        # lidar: depth-edge points within this of a moving road user's box
-                                             # leave the alignment (dense depth, rendered at its image's
-                                             # instant, keeps them; the time model is the camera's own motion; merged
-                                             # sweeps smear a mover by its travel between them: 1.7 m at 10 m/s
-                                             # for the synthetic rig's 167 ms; 1.0 m, time curve only, left
-                                             # --lidar-sweeps 2 with 2 warnings in 10 seeds, this none; the
-                                             # one-sweep figures equal)
+                                             # leave both alignment curves, since the time model is the camera's
+                                             # own motion (dense depth, rendered at its image's instant, keeps
+                                             # them). Merged sweeps smear a mover by its travel between them
+                                             # (1.7 m at 10 m/s for the synthetic rig's 167 ms): 1 m on the time
+                                             # curve alone left --lidar-sweeps 2 with 2 warnings in 10 clean
+                                             # seeds, 2.5 m on both none, with the one-sweep figures unchanged
     align_mover_speed_mps: float = 0.5       # lidar: a box faster than this between adjacent box times moves
     align_judge_shift_zoom: bool = False     # lidar: shift/zoom are reported only (moving agents and few edges
                                              # leave false peaks); the time offset is judged
