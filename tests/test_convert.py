@@ -353,12 +353,15 @@ def test_size_options_exclude_each_other_and_default_to_518x294():
 
 def test_ctrl_c_prints_one_line_exits_130_and_leaves_no_worker(raw, tmp_path):
     out = tmp_path / "out"
-    env = dict(os.environ, TOY_SCENE_DELAY_S="1.5")
+    env = dict(os.environ, TOY_LATER_SCENES_DELAY_S="60")
+    # a terminal's foreground job has SIGINT at its default; a suite started in the background (nohup, `cmd &`)
+    # hands its children SIGINT ignored, and Python then installs no KeyboardInterrupt handler at all
     p = subprocess.Popen(_cli(raw, out, "--workers", "2"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=env, start_new_session=True)
+                         env=env, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     done = out / ".gwdata" / "done"
     _wait_for(lambda: p.poll() is not None or (done.exists() and any(done.iterdir())))
-    assert p.poll() is None  # 4 scenes at >= 1.5 s each on 2 workers: still running
+    assert p.poll() is None  # the first scene is done, the other three take 60 s each: still running
     os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
     stdout, stderr = p.communicate(timeout=60)
     assert p.returncode == 130

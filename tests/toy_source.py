@@ -64,8 +64,14 @@ class ToySource(Source):
 
     @classmethod
     def load_scene(cls, task, options):
-        # tests that interrupt a run need scenes that take a while: TOY_SCENE_DELAY_S seconds each
-        time.sleep(float(os.environ.get("TOY_SCENE_DELAY_S", "0")))
+        # tests that interrupt a run need scenes that take a while: TOY_SCENE_DELAY_S seconds each, or
+        # TOY_LATER_SCENES_DELAY_S for every scene but the first (so that one finishes while the rest still run,
+        # however loaded the machine)
+        delay = float(os.environ.get("TOY_SCENE_DELAY_S", "0"))
+        later = os.environ.get("TOY_LATER_SCENES_DELAY_S")
+        if later and task.scene != min(p.name for p in Path(task.payload).parent.iterdir() if p.is_dir()):
+            delay = float(later)
+        time.sleep(delay)
         folder = Path(task.payload)
         try:
             meta = json.loads((folder / "frames.json").read_text())
