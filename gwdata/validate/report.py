@@ -181,6 +181,17 @@ def contact_sheet(clip) -> str:
     return _png(fig)
 
 
+def _moved(K, motion, offset: float, px, py, pz) -> tuple:
+    """Pixels (u, v) of points at pixels (px, py) with depth pz (N,) after the camera's own motion over a time
+    offset of ``offset`` s (the alignment's time model: depth taken that long after its image, moved back)."""
+    M, dt = motion
+    P = np.stack([(px - K[0, 2]) / K[0, 0] * pz, (py - K[1, 2]) / K[1, 1] * pz, pz], 1)
+    R, t = alignment._fractional(M, np.array([offset / dt]))
+    Q = (P - t[0]) @ R[0]
+    zq = np.maximum(Q[:, 2], 1e-3)
+    return K[0, 0] * Q[:, 0] / zq + K[0, 2], K[1, 1] * Q[:, 1] / zq + K[1, 2]
+
+
 def edge_crop(clip, est, kind: str, size: int = 64) -> str:
     """A ``size`` x ``size`` crop at the stored resolution of the clip's current frame where the estimated time
     offset moves the depth edges most (the densest edges without an estimate): the depth drawn as points over the image as stored, and beside it the same points moved by the
@@ -205,12 +216,8 @@ def edge_crop(clip, est, kind: str, size: int = 64) -> str:
     if motion is not None and est is not None and abs(est.time_offset) > 0:
         # where the estimated offset moves the edges most (near edges away from the principal point): there a
         # misalignment shows
-        M, dt = motion
-        P = np.stack([(x - K[0, 2]) / K[0, 0] * z, (y - K[1, 2]) / K[1, 1] * z, z], 1)
-        R, t = alignment._fractional(M, np.array([est.time_offset / dt]))
-        Q = (P - t[0]) @ R[0]
-        zq = np.maximum(Q[:, 2], 1e-3)
-        weight = np.hypot(K[0, 0] * Q[:, 0] / zq + K[0, 2] - x, K[1, 1] * Q[:, 1] / zq + K[1, 2] - y) + 0.1
+        mu, mv = _moved(K, motion, est.time_offset, x, y, z)
+        weight = np.hypot(mu - x, mv - y) + 0.1
     # the crop holding the most edge displacement (the most edge points without an estimate), on a coarse grid
     best, corner = -1.0, (0, 0)
     for y0 in range(0, max(H - c, 0) + 1, max(c // 4, 1)):
@@ -227,17 +234,9 @@ def edge_crop(clip, est, kind: str, size: int = 64) -> str:
     ex, ey, ez = x[inside], y[inside], z[inside]
     panels = [(u.astype(np.float64), v.astype(np.float64), ex - x0, ey - y0, "depth as stored")]
     if motion is not None and est is not None:
-        M, dt = motion
-        R, t = alignment._fractional(M, np.array([est.time_offset / dt]))
-
-        def moved(px, py, pz):
-            P = np.stack([(px - K[0, 2]) / K[0, 0] * pz, (py - K[1, 2]) / K[1, 1] * pz, pz], 1)
-            Q = (P - t[0]) @ R[0]
-            zq = np.maximum(Q[:, 2], 1e-3)
-            return K[0, 0] * Q[:, 0] / zq + K[0, 2] - x0, K[1, 1] * Q[:, 1] / zq + K[1, 2] - y0
-
-        panels.append((*moved(u + x0, v + y0, d), *moved(ex, ey, ez),
-                       f"moved by the estimated {1000 * est.time_offset:+.1f} ms"))
+        pu, pv = _moved(K, motion, est.time_offset, u + x0, v + y0, d)
+        eu, ev = _moved(K, motion, est.time_offset, ex, ey, ez)
+        panels.append((pu - x0, pv - y0, eu - x0, ev - y0, f"moved by the estimated {1000 * est.time_offset:+.1f} ms"))
     for ax, (pu, pv, eu, ev, title) in zip(axes, panels):
         ax.imshow(img[y0:y0 + c, x0:x0 + c], interpolation="nearest")
         sc = ax.scatter(pu, pv, c=d, s=28, cmap="turbo", vmin=0, vmax=vmax, linewidths=0)
