@@ -22,7 +22,6 @@ from . import clip as clipfmt
 from . import depth_quality, geometry, imaging, undistorted_region
 from .errors import BadInput, GwdataError
 
-TRAJ_STEP_S = 0.5      # NAVSIM: 8 poses at 0.5 s
 STEP_TOLERANCE = 0.2    # consecutive clip frames are less than 20 % off the step apart
 
 # Clip skip reasons: the keys of StreamAssembler.skipped, of done records' clip_skips and of the summary. Code and
@@ -384,7 +383,7 @@ class StreamAssembler:
         for _ in range(count):
             if last is not None:  # each clip asks for the same chains (trajectory, agents): look each step up once
                 if last not in self._next_traj:
-                    self._next_traj[last] = next_at_step(self._times, last, TRAJ_STEP_S)
+                    self._next_traj[last] = next_at_step(self._times, last, clipfmt.TRAJECTORY_STEP_S)
                 last = self._next_traj[last]
             slots.append(last)
         return slots

@@ -46,6 +46,7 @@ AGENT_CATEGORIES = ("vehicle", "pedestrian", "cyclist", "unknown")
 EGO_STATUS_NAMES = ("vx", "vy", "ax", "ay", "steering", "yaw_rate", "cmd_left", "cmd_straight", "cmd_right",
                     "cmd_unknown")
 TRAJECTORY_POSES = 8
+TRAJECTORY_STEP_S = 0.5  # NAVSIM: the trajectory's poses, and the agent boxes after the current frame, 0.5 s apart
 DEPTH_SCALE = 256.0
 MAX_STORED_DEPTH = 65535 / DEPTH_SCALE
 JPEG_QUALITY = 95

@@ -139,6 +139,16 @@ def _fractional(M, a) -> tuple:
     return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * (Kx @ Kx), t
 
 
+def time_shifted(P, K, motion, times) -> tuple:
+    """Pixels (tx, ty), each (D, N), of camera points P (N, 3) taken ``times`` (D,) s after their image, moved
+    back into the camera at the image's time by its own motion ``motion`` = (M (4, 4), dt): inv(M^(d / dt))."""
+    M, dt = motion
+    Ra, ta = _fractional(M, np.asarray(times, dtype=np.float64) / dt)
+    Q = (P[None] - ta[:, None]) @ Ra  # row vectors: (P - t) R = (R^T (P - t))^T, into the camera at t
+    zq = np.maximum(Q[..., 2], 1e-3)
+    return K[0, 0] * Q[..., 0] / zq + K[0, 2], K[1, 1] * Q[..., 1] / zq + K[1, 2]
+
+
 def _sample(G, mx, my, n):
     vals = cv2.remap(G, np.ascontiguousarray(mx, dtype=np.float32).reshape(-1, n),
                      np.ascontiguousarray(my, dtype=np.float32).reshape(-1, n), cv2.INTER_LINEAR,
@@ -206,12 +216,7 @@ def frame_scores(image, depth, K, kind: str, th, motion=None, sparse=None, mover
     grid_scores = _sample(G, mx, my, ns) * (n / ns)  # the frame keeps the weight of its n points
     time_scores = np.zeros(len(times))
     if motion is not None and np.isfinite(motion[0]).all() and motion[1] > 0:
-        M, dt = motion
-        Ra, ta = _fractional(M, times / dt)
-        Q = (P[None] - ta[:, None]) @ Ra  # row vectors: (P - t) R = (R^T (P - t))^T, into the camera at t
-        zq = np.maximum(Q[..., 2], 1e-3)
-        tx = K[0, 0] * Q[..., 0] / zq + cx
-        ty = K[1, 1] * Q[..., 1] / zq + cy
+        tx, ty = time_shifted(P, K, motion, times)
         # the time curve: the gradient blurred (a LiDAR edge point sits anywhere between two returns, ~2.6 px
         # apart at 518 wide, so an unblurred 1-px gradient ridge turns each point's curve into a spike train;
         # the blur scales with the width as that spacing does), and each point weighted by how far the searched offsets move it (a far point or one near the

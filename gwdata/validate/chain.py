@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import clip as clipfmt
 from .. import geometry
 from .batch import add_max_pairs, by_layout, masked_max, stacked
 from .findings import FAIL, PASS, WARN, status_of
-
-TRAJECTORY_STEP_S = 0.5
 
 
 def check_clips(clips: list, th, checks: dict):
@@ -51,7 +50,7 @@ def _check_group(clips: list, th, checks: dict):
                       lambda k: f"rel_pose off the pose chain by {dt[k]:.3g} m, {np.degrees(dr[k]):.3g} deg")
 
     # trajectory against the future frames' poses
-    m = meta[0]["step_s"] / TRAJECTORY_STEP_S
+    m = meta[0]["step_s"] / clipfmt.TRAJECTORY_STEP_S
     has = np.array([bool(x["available"]["trajectory"]) for x in meta])
     if has.any() and n_fut and abs(m - round(m)) < 1e-6 and round(m) >= 1:
         m = int(round(m))

@@ -182,14 +182,11 @@ def contact_sheet(clip) -> str:
 
 
 def _moved(K, motion, offset: float, px, py, pz) -> tuple:
-    """Pixels (u, v) of points at pixels (px, py) with depth pz (N,) after the camera's own motion over a time
-    offset of ``offset`` s (the alignment's time model: depth taken that long after its image, moved back)."""
-    M, dt = motion
+    """Pixels (u, v) of points at pixels (px, py) with depth pz (N,) moved by the alignment's time model over a
+    time offset of ``offset`` s."""
     P = np.stack([(px - K[0, 2]) / K[0, 0] * pz, (py - K[1, 2]) / K[1, 1] * pz, pz], 1)
-    R, t = alignment._fractional(M, np.array([offset / dt]))
-    Q = (P - t[0]) @ R[0]
-    zq = np.maximum(Q[:, 2], 1e-3)
-    return K[0, 0] * Q[:, 0] / zq + K[0, 2], K[1, 1] * Q[:, 1] / zq + K[1, 2]
+    tx, ty = alignment.time_shifted(P, K, motion, [offset])
+    return tx[0], ty[0]
 
 
 def edge_crop(clip, est, kind: str, size: int = 64) -> str:

@@ -33,7 +33,6 @@ from .thresholds import thresholds_for
 
 SMALL_FIELDS = ("meta", "intrinsics", "T_ego_cam", "rel_pose", "pose_enc", "T_cur_ego", "trajectory",
                 "ego_status", "ego_status_valid", "agents", "map")
-TRAJ_STEP_S = 0.5  # the clip's agent boxes are at the current frame and the trajectory's times, 0.5 s apart
 DEPTH_BINS = np.concatenate([[0.0], np.geomspace(0.1, 300.0, 61)])
 WARP_BINS = np.concatenate([[0.0], np.geomspace(1e-4, 2.0, 57)])
 
@@ -326,8 +325,8 @@ def _movers(clip, k: int, th):
         return None
     step = float(meta["step_s"])
     j = k - (int(meta["n_obs"]) - 1)
-    slots = round(j * step / TRAJ_STEP_S) if step > 0 else -1
-    if j < 0 or slots >= ag["boxes"].shape[0] or abs(slots * TRAJ_STEP_S - j * step) > 1e-6:
+    slots = round(j * step / clipfmt.TRAJECTORY_STEP_S) if step > 0 else -1
+    if j < 0 or slots >= ag["boxes"].shape[0] or abs(slots * clipfmt.TRAJECTORY_STEP_S - j * step) > 1e-6:
         return None
     boxes, valid = np.asarray(ag["boxes"], np.float64), np.asarray(ag["valid"], bool)
     here = valid[slots]
@@ -337,7 +336,7 @@ def _movers(clip, k: int, th):
     for o in (slots - 1, slots + 1):
         if 0 <= o < boxes.shape[0]:
             both = here & valid[o]
-            v = np.linalg.norm(boxes[slots, :, :2] - boxes[o, :, :2], axis=-1) / TRAJ_STEP_S
+            v = np.linalg.norm(boxes[slots, :, :2] - boxes[o, :, :2], axis=-1) / clipfmt.TRAJECTORY_STEP_S
             speed = np.where(both, np.where(np.isfinite(speed), np.maximum(speed, v), v), speed)
     moving = here & (speed > th.align_mover_speed_mps)
     T = np.asarray(clip["T_cur_ego"][k], np.float64) @ np.asarray(clip["T_ego_cam"][k], np.float64)
